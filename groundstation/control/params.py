@@ -1,0 +1,64 @@
+"""Typed, frozen parameters of the flock controller and its model.
+
+Plain values only: loading them from TOML lives in :mod:`sim.scenario` (and, later,
+the mission loader), so the numerics never see a file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+Tightening = Literal["none", "lemma1"]
+
+
+@dataclass(frozen=True, slots=True)
+class FlockParams:
+    """Model, limits and radii shared by every vehicle of a flock (paper Sec. II, VI).
+
+    Attributes:
+        dim: Spatial dimension m (2 or 3).
+        sample_time_s: Control period T_s in seconds.
+        horizon: Prediction horizon H in steps (>= 2).
+        max_speed_mps: Speed bound v̄ (the paper's p̄) in m/s, 2-norm (2).
+        max_accel_mps2: Input bound ū in m/s², 2-norm (2).
+        r_sep_m: Minimum separation between flock mates r_n in m (6).
+        r_comm_m: Proximity-network radius r_c in m (4); must exceed r_sep_m.
+        r_obs_m: Minimum vehicle-obstacle distance r_o in m (16).
+        q_position: Weight of position error in Q (Q = diag(q_p I, q_v I)).
+        q_velocity: Weight of velocity error in Q.
+        r_input: Weight of the input in R (R = r I).
+        polygon_sides: Sides of the inscribed polygon approximating 2-norm bounds in 2-D
+            (in 3-D the polyhedron uses this many azimuths on each of its latitude rings).
+    """
+
+    dim: int = 2
+    sample_time_s: float = 0.1
+    horizon: int = 15
+    max_speed_mps: float = 3.0
+    max_accel_mps2: float = 2.0
+    r_sep_m: float = 5.0
+    r_comm_m: float = 7.0
+    r_obs_m: float = 5.0
+    q_position: float = 1.0
+    q_velocity: float = 1.0
+    r_input: float = 0.1
+    polygon_sides: int = 8
+
+
+@dataclass(frozen=True, slots=True)
+class AdmmParams:
+    """Consensus-ADMM settings (22)-(24) and the stop criterion (12).
+
+    Attributes:
+        rho: Penalty weight ρ_i of the augmented cost (10), same for every vehicle.
+        max_iterations: Iteration cap of one control step (paper: 10).
+        epsilon: Residual bound ε of (12), in state units (m and m/s).
+        tightening: ``"lemma1"`` applies Lemma 1's input tightening (13) and the
+            relaxation α of (14); ``"none"`` runs the untightened controller.
+    """
+
+    rho: float = 2.0
+    max_iterations: int = 10
+    epsilon: float = 0.1
+    tightening: Tightening = "none"
