@@ -101,7 +101,9 @@ class Obstacle:
 
     def at(self, dt_s: float) -> Obstacle:
         """Predicted obstacle ``dt_s`` seconds later (17), constant velocity."""
-        return Obstacle(self.position_m + dt_s * self.velocity_mps, self.velocity_mps, self.radius_m)
+        return Obstacle(
+            self.position_m + dt_s * self.velocity_mps, self.velocity_mps, self.radius_m
+        )
 
 
 @dataclass(frozen=True, slots=True)
