@@ -54,11 +54,14 @@ class AdmmParams:
         rho: Penalty weight ρ_i of the augmented cost (10), same for every vehicle.
         max_iterations: Iteration cap of one control step (paper: 10).
         epsilon: Residual bound ε of (12), in state units (m and m/s).
-        tightening: ``"lemma1"`` applies Lemma 1's input tightening (13) and the
-            relaxation α of (14); ``"none"`` runs the untightened controller.
+        tightening: ``"lemma1"`` applies Lemma 1's input tightening (13); ``"none"``
+            runs the untightened controller. The relaxation α of (14) applies in both.
+        warm_start_multipliers: Start each step from the shifted multipliers λ of the
+            previous step instead of λ = 0 (Algorithm 1, line 4); see docs/paper-notes.md.
     """
 
     rho: float = 2.0
     max_iterations: int = 10
     epsilon: float = 0.1
     tightening: Tightening = "none"
+    warm_start_multipliers: bool = True

@@ -1,0 +1,156 @@
+"""DMPC-ADMM flock controller (Algorithm 1) stepping every local controller in turn.
+
+This is the single-threaded composition of :class:`~groundstation.control.admm.LocalController`
+over an :class:`~groundstation.control.admm.InProcessTransport`; the runtime runs the same
+controllers in worker threads with another transport.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from groundstation.control.admm import (
+    ConsensusMessage,
+    InProcessTransport,
+    LocalController,
+    Message,
+    PlanMessage,
+    StateAnnouncement,
+)
+from groundstation.control.graph import neighbour_sets
+from groundstation.control.model import (
+    DoubleIntegrator,
+    admm_adjustments,
+    stage_weights,
+    terminal_design,
+)
+from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.control.problem import obstacle_predictions, reference_trajectory
+from groundstation.control.solver import Backend
+from groundstation.control.types import (
+    ControlOutput,
+    ControlStats,
+    FlockState,
+    Obstacle,
+    Reference,
+)
+from groundstation.errors import ModelError
+
+
+class DmpcController:
+    """Algorithm 1 for a whole flock, one local controller per vehicle.
+
+    Args:
+        flock: Model, limits and radii.
+        admm: ADMM settings (ρ, iteration cap, ε, tightening).
+        n_vehicles: Flock size n.
+        backend: QP solver of the local problems.
+    """
+
+    name = "dmpc"
+
+    def __init__(
+        self,
+        flock: FlockParams,
+        admm: AdmmParams,
+        n_vehicles: int,
+        *,
+        backend: Backend = "daqp",
+    ) -> None:
+        self.flock = flock
+        self.admm = admm
+        self.model = DoubleIntegrator(flock.dim, flock.sample_time_s)
+        q, r = stage_weights(flock)
+        self.terminal = terminal_design(self.model, q, r)
+        bounds, alpha = admm_adjustments(flock, admm)
+        if np.any(bounds <= 0.0):
+            raise ModelError(
+                "Lemma 1's tightening leaves no admissible input (ū - η1 - η2 <= 0); "
+                'use tightening = "none" or a smaller ε / larger T_s'
+            )
+        self.alpha_m = alpha
+        self.controllers = [
+            LocalController(i, n_vehicles, flock, admm, self.terminal, bounds, alpha, backend)
+            for i in range(n_vehicles)
+        ]
+        self._k = 0
+        self.last_iterations = 0
+        self.last_residuals: list[float] = []
+
+    def _inboxes(self, transport: InProcessTransport) -> list[list[Message]]:
+        """Every controller's mail, taken before any of them answers (a synchronous round)."""
+        return [transport.receive(i) for i in range(len(self.controllers))]
+
+    def reset(self) -> None:
+        """Forget plans and warm starts of every local controller."""
+        for c in self.controllers:
+            c.reset()
+        self._k = 0
+
+    def step(
+        self, state: FlockState, reference: Reference, obstacles: Sequence[Obstacle]
+    ) -> ControlOutput:
+        """One sample of Algorithm 1: ADMM rounds until (12) holds or the cap is hit."""
+        start = time.perf_counter()
+        n = state.n
+        if n != len(self.controllers):
+            raise ModelError(f"controller built for {len(self.controllers)} vehicles, got {n}")
+        x = state.stacked()
+        if not np.all(np.isfinite(x)):
+            raise ModelError("flock state contains NaN or inf")
+        flock = self.flock
+        ref = reference_trajectory(self.model, reference.stacked(), flock.horizon)
+        obs_pos, obs_r = obstacle_predictions(
+            [(o.position_m, o.velocity_mps, o.radius_m) for o in obstacles],
+            flock.sample_time_s,
+            flock.horizon,
+            flock.dim,
+        )
+        neighbours = neighbour_sets(state.position_m, flock.r_comm_m)
+        transport = InProcessTransport()
+        k = self._k
+        for i, ctrl in enumerate(self.controllers):
+            for msg in ctrl.announce(k, x[i], ref, neighbours[i]):
+                transport.send(msg)
+        for ctrl, inbox in zip(self.controllers, self._inboxes(transport), strict=True):
+            anns = [m for m in inbox if isinstance(m, StateAnnouncement)]
+            ctrl.begin_step(ref, anns, obs_pos, obs_r)
+
+        residual = np.inf
+        iterations = 0
+        residuals: list[float] = []
+        for iterations in range(1, self.admm.max_iterations + 1):  # noqa: B007
+            for ctrl in self.controllers:
+                for msg in ctrl.solve():
+                    transport.send(msg)
+            for ctrl, inbox in zip(self.controllers, self._inboxes(transport), strict=True):
+                plans = [m for m in inbox if isinstance(m, PlanMessage)]
+                for msg in ctrl.average(plans):
+                    transport.send(msg)
+            residuals = []
+            for ctrl, inbox in zip(self.controllers, self._inboxes(transport), strict=True):
+                zs = [m for m in inbox if isinstance(m, ConsensusMessage)]
+                residuals.append(ctrl.update(zs))
+            residual = max(residuals)
+            if residual <= self.admm.epsilon:  # (12) for every controller
+                break
+        self.last_iterations = iterations
+        self.last_residuals = residuals
+
+        results = [ctrl.finish_step() for ctrl in self.controllers]
+        self._k += 1
+        u = np.vstack([r.input_mps2 for r in results])
+        mask = np.array([r.fallback for r in results])
+        stats = ControlStats(
+            iterations=iterations,
+            residual=float(residual),
+            converged=bool(residual <= self.admm.epsilon),
+            compute_ms=1e3 * (time.perf_counter() - start),
+            solver_ms=float(sum(r.solver_ms for r in results)),
+            fallbacks=int(mask.sum()),
+            infeasible=int(sum(r.infeasible for r in results)),
+        )
+        return ControlOutput(u, stats, mask)

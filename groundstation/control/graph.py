@@ -1,0 +1,30 @@
+"""Proximity network (4): edges between vehicles closer than r_c, recomputed every step."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from groundstation.control.types import FloatArray
+
+
+def adjacency(position_m: FloatArray, r_comm_m: float) -> np.ndarray:
+    """(n, n) boolean adjacency with d_ij < r_c and i ≠ j (4)."""
+    q = np.asarray(position_m, dtype=float)
+    diff = q[:, None, :] - q[None, :, :]
+    dist = np.sqrt(np.einsum("ijm,ijm->ij", diff, diff))
+    adj = dist < r_comm_m
+    np.fill_diagonal(adj, False)
+    return adj
+
+
+def neighbour_sets(position_m: FloatArray, r_comm_m: float) -> list[tuple[int, ...]]:
+    """N_i(k) for every vehicle, sorted; a neighbourhood may be empty."""
+    adj = adjacency(position_m, r_comm_m)
+    return [tuple(int(j) for j in np.flatnonzero(row)) for row in adj]
+
+
+def edges(position_m: FloatArray, r_comm_m: float) -> tuple[tuple[int, int], ...]:
+    """Undirected edges (i, j), i < j, of the proximity network (4)."""
+    adj = adjacency(position_m, r_comm_m)
+    ii, jj = np.nonzero(np.triu(adj, 1))
+    return tuple((int(i), int(j)) for i, j in zip(ii, jj, strict=True))

@@ -1,0 +1,314 @@
+"""QP solver workspaces for the local and centralized problems.
+
+A workspace is created once per vehicle and per problem structure and solves the
+successive instances of that structure warm-started, updating the solver's data
+in place. Infeasibility is a result (:class:`QpSolution`), never an exception.
+
+Constraint generation: most rows of our QPs (polygon sides of speed and input
+bounds, far-away separations) are inactive. The workspace keeps a working set of
+rows, solves the QP restricted to it, checks every row of the full problem and adds
+the violated ones until none is. A solution of the restricted QP that satisfies
+all rows is the solution of the full QP (the restricted QP is a relaxation), so
+this is exact, not an approximation; and if the restricted QP is infeasible, so
+is the full one.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Literal, Protocol
+
+import numpy as np
+
+from groundstation.control.problem import QpMatrices
+from groundstation.control.types import FloatArray
+from groundstation.errors import ModelError
+
+Backend = Literal["proxsuite", "daqp"]
+_INF = 1e20
+
+
+class SolveStatus(StrEnum):
+    """How a QP solve ended."""
+
+    SOLVED = "solved"
+    INFEASIBLE = "infeasible"
+    MAX_ITER = "max_iter"
+
+
+@dataclass(frozen=True, slots=True)
+class QpSolution:
+    """Result of one QP solve.
+
+    Attributes:
+        status: How it ended; only ``SOLVED`` carries a usable ``u``.
+        u: (nv,) minimiser, or None.
+        iterations: Solver iterations summed over constraint-generation rounds.
+        rounds: Constraint-generation rounds (restricted solves).
+        working_rows: Inequality rows in the final working set.
+        solve_ms: Wall time of the whole call in milliseconds.
+        max_violation: Largest violation of any row of the full QP at ``u``.
+    """
+
+    status: SolveStatus
+    u: FloatArray | None
+    iterations: int
+    rounds: int
+    working_rows: int
+    solve_ms: float
+    max_violation: float
+
+    @property
+    def solved(self) -> bool:
+        """Whether ``u`` is the QP's solution."""
+        return self.status is SolveStatus.SOLVED
+
+
+class _Restricted(Protocol):
+    """Solves min ½uᵀHu + gᵀu, A u = b, C u <= c for a subset of C's rows."""
+
+    def solve(
+        self, qp: QpMatrices, rows: np.ndarray, warm: np.ndarray | None
+    ) -> tuple[SolveStatus, np.ndarray | None, int]: ...
+
+
+class _ProxsuiteRestricted:
+    """proxsuite dense workspace with a fixed row capacity, updated in place.
+
+    Unused rows are zero with infinite bounds, so a change of working set is an
+    in-place ``update`` of C and its bounds rather than a new workspace.
+    """
+
+    def __init__(self, eps_abs: float) -> None:
+        self._eps_abs = eps_abs
+        self._qp: object | None = None
+        self._dims: tuple[int, int, int] = (0, 0, 0)
+        self._solved_once = False
+        self._h_id: int | None = None
+
+    def _create(self, nv: int, ne: int, capacity: int) -> object:
+        import proxsuite
+
+        dense = proxsuite.proxqp.dense
+        qp = dense.QP(
+            nv, ne, capacity, box_constraints=False, dense_backend=dense.DenseBackend.PrimalDualLDLT
+        )
+        qp.settings.eps_abs = self._eps_abs
+        qp.settings.eps_rel = 0.0
+        qp.settings.max_iter = 1000
+        qp.settings.verbose = False
+        return qp
+
+    def solve(
+        self, qp: QpMatrices, rows: np.ndarray, warm: np.ndarray | None
+    ) -> tuple[SolveStatus, np.ndarray | None, int]:
+        import proxsuite
+
+        nv, ne = qp.nv, qp.a_eq.shape[0]
+        k = int(rows.size)
+        capacity = self._dims[2]
+        fresh = self._qp is None or self._dims[:2] != (nv, ne) or k > capacity
+        if fresh:
+            capacity = max(16, int(np.ceil(max(k, 1) * 1.5 / 16.0)) * 16)
+        c = np.zeros((capacity, nv))
+        lower = np.full(capacity, -_INF)
+        upper = np.full(capacity, _INF)
+        c[:k] = qp.c[rows]
+        upper[:k] = qp.c_upper[rows]
+        if fresh:
+            self._qp = self._create(nv, ne, capacity)
+            self._dims = (nv, ne, capacity)
+            self._solved_once = False
+            self._qp.init(qp.h, qp.g, qp.a_eq, qp.b_eq, c, lower, upper)  # type: ignore[attr-defined]
+            self._h_id = id(qp.h)
+        else:
+            h = None if self._h_id == id(qp.h) else qp.h
+            self._qp.update(H=h, g=qp.g, A=qp.a_eq, b=qp.b_eq, C=c, l=lower, u=upper)  # type: ignore[attr-defined]
+            self._h_id = id(qp.h)
+        solver = self._qp
+        if self._solved_once:
+            solver.settings.initial_guess = (  # type: ignore[attr-defined]
+                proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            )
+        solver.solve()  # type: ignore[attr-defined]
+        self._solved_once = True
+        status = solver.results.info.status  # type: ignore[attr-defined]
+        iters = int(solver.results.info.iter)  # type: ignore[attr-defined]
+        out = proxsuite.proxqp.QPSolverOutput
+        if status == out.PROXQP_SOLVED:
+            return SolveStatus.SOLVED, np.array(solver.results.x), iters  # type: ignore[attr-defined]
+        if status in (out.PROXQP_PRIMAL_INFEASIBLE, out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE):
+            # The next instance starts cold: a warm start from an infeasible iterate is poor.
+            self._qp = None
+            return SolveStatus.INFEASIBLE, None, iters
+        self._qp = None
+        return SolveStatus.MAX_ITER, None, iters
+
+
+class _DaqpRestricted:
+    """DAQP (dual active set) in a persistent ``daqp.Model``, updated in place.
+
+    The model holds the equality rows and a fixed capacity of inequality rows
+    (unused ones are zero with infinite bounds). Between ADMM iterations only the
+    linear term changes: ``update(f=...)`` keeps the factorisation and the active
+    set, which is the warm start. A change of working set or of the rows is an
+    in-place ``update`` of A and its bounds.
+    """
+
+    def __init__(self, eps_abs: float) -> None:
+        self._eps_abs = eps_abs
+        self._model: object | None = None
+        self._dims: tuple[int, int, int] = (0, 0, 0)
+        self._held: tuple[object, ...] = ()  # arrays of the current setup (kept alive)
+        self._rows = np.zeros(0, dtype=np.int64)
+
+    def _pack(self, qp: QpMatrices, rows: np.ndarray, capacity: int) -> tuple[np.ndarray, ...]:
+        ne = qp.a_eq.shape[0]
+        a = np.zeros((ne + capacity, qp.nv))
+        upper = np.full(ne + capacity, _INF)
+        lower = np.full(ne + capacity, -_INF)
+        a[:ne] = qp.a_eq
+        upper[:ne] = qp.b_eq
+        lower[:ne] = qp.b_eq
+        k = rows.size
+        a[ne : ne + k] = qp.c[rows]
+        upper[ne : ne + k] = qp.c_upper[rows]
+        sense = np.zeros(ne + capacity, dtype=np.int32)
+        sense[:ne] = 5
+        return a, upper, lower, sense
+
+    def solve(
+        self, qp: QpMatrices, rows: np.ndarray, warm: np.ndarray | None
+    ) -> tuple[SolveStatus, np.ndarray | None, int]:
+        import daqp
+
+        nv, ne = qp.nv, qp.a_eq.shape[0]
+        capacity = self._dims[2]
+        held = (qp.h, qp.a_eq, qp.b_eq, qp.c, qp.c_upper)
+        same_data = len(self._held) == len(held) and all(
+            x is y for x, y in zip(self._held, held, strict=True)
+        )
+        same_rows = same_data and np.array_equal(rows, self._rows)
+        if self._model is None or self._dims[:2] != (nv, ne) or rows.size > capacity:
+            capacity = max(32, int(np.ceil(max(rows.size, 1) * 1.5 / 16.0)) * 16)
+            a, upper, lower, sense = self._pack(qp, rows, capacity)
+            model = daqp.Model()
+            model.settings = {"primal_tol": self._eps_abs}
+            model.setup(np.array(qp.h), np.array(qp.g), a, upper, lower, sense)
+            self._model = model
+            self._dims = (nv, ne, capacity)
+        elif same_rows:
+            self._model.update(f=np.array(qp.g))  # type: ignore[attr-defined]
+        else:
+            a, upper, lower, _ = self._pack(qp, rows, capacity)
+            h = None if self._held and self._held[0] is qp.h else np.array(qp.h)
+            self._model.update(H=h, f=np.array(qp.g), A=a, bupper=upper, blower=lower)  # type: ignore[attr-defined]
+        self._held = held
+        self._rows = rows.copy()
+        x, _, flag, info = self._model.solve()  # type: ignore[attr-defined]
+        iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+        if flag in (1, 2):  # 2: soft optimal
+            return SolveStatus.SOLVED, np.array(x, dtype=float), iters
+        self._model = None  # start the next instance from a fresh setup
+        if flag == -1:
+            return SolveStatus.INFEASIBLE, None, iters
+        return SolveStatus.MAX_ITER, None, iters
+
+
+class QpWorkspace:
+    """Warm-started, in-place-updated solver of successive instances of one QP structure.
+
+    Args:
+        backend: ``"daqp"`` (default, measured faster here) or ``"proxsuite"``.
+        tolerance: Feasibility tolerance of rows and solver (absolute).
+        max_rounds: Constraint-generation rounds before giving up (``MAX_ITER``).
+        keep_slack: Rows whose slack at the previous solution is below this stay in
+            the working set of the next solve.
+    """
+
+    def __init__(
+        self,
+        backend: Backend = "daqp",
+        *,
+        tolerance: float = 1e-7,
+        max_rounds: int = 50,
+        keep_slack: float = 1e-3,
+    ) -> None:
+        if backend == "proxsuite":
+            self._solver: _Restricted = _ProxsuiteRestricted(tolerance)
+        elif backend == "daqp":
+            self._solver = _DaqpRestricted(tolerance)
+        else:
+            raise ModelError(f"unknown QP backend {backend!r}")
+        self.backend = backend
+        self._tol = tolerance
+        self._max_rounds = max_rounds
+        self._keep_slack = keep_slack
+        self._shape: tuple[int, int, int] | None = None
+        self._previous: np.ndarray | None = None
+        self._working: np.ndarray | None = None
+        self._rows_of: object | None = None
+
+    def reset(self) -> None:
+        """Forget the warm start and working set."""
+        self._shape = None
+        self._previous = None
+        self._working = None
+
+    def solve(self, qp: QpMatrices) -> QpSolution:
+        """Solve ``qp`` exactly, warm-started from the previous instance of the same shape."""
+        start = time.perf_counter()
+        shape = (qp.nv, qp.a_eq.shape[0], qp.c.shape[0])
+        if not (np.all(np.isfinite(qp.g)) and np.all(np.isfinite(qp.c_upper))):
+            raise ModelError("QP data contains NaN or inf")
+        if self._shape != shape:
+            self._previous = None
+            self._shape = shape
+        prev = self._previous
+        if self._working is not None and self._rows_of is qp.c and prev is not None:
+            # Same rows as the previous solve (another ADMM iteration): keep the set, so
+            # only the linear term of the solver's workspace changes.
+            working = self._working.copy()
+        elif prev is not None and qp.c.shape[0]:
+            working = qp.c @ prev - qp.c_upper > -self._keep_slack
+        else:
+            working = np.zeros(qp.c.shape[0], dtype=bool)
+        self._rows_of = qp.c
+        iterations = 0
+        u: np.ndarray | None = None
+        status = SolveStatus.MAX_ITER
+        violation = np.inf
+        rounds = 0
+        for rounds in range(1, self._max_rounds + 1):  # noqa: B007
+            rows = np.flatnonzero(working)
+            status, u, its = self._solver.solve(qp, rows, prev)
+            iterations += its
+            if u is None:
+                break
+            slack = qp.c @ u - qp.c_upper if qp.c.shape[0] else np.zeros(0)
+            violated = slack > self._tol
+            violation = float(slack.max()) if slack.size else 0.0
+            if not violated.any():
+                status = SolveStatus.SOLVED
+                break
+            working |= violated
+            prev = u
+            status = SolveStatus.MAX_ITER
+        if status is not SolveStatus.SOLVED:
+            u = None
+            self._previous = None
+            self._working = None
+        else:
+            self._previous = u
+            self._working = working
+        return QpSolution(
+            status=status,
+            u=u,
+            iterations=iterations,
+            rounds=rounds,
+            working_rows=int(working.sum()),
+            solve_ms=1e3 * (time.perf_counter() - start),
+            max_violation=violation if u is not None else float("inf"),
+        )
