@@ -17,7 +17,6 @@ messages below, through a :class:`Transport`. One control step is
 
 from __future__ import annotations
 
-import time
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ from groundstation.control.problem import (
     ProblemData,
     ProblemStructure,
     QpMatrices,
+    RowKind,
     build_qp,
     equality_rows,
     inequality_rows,
@@ -191,7 +191,7 @@ class LocalController:
 
     def reset(self) -> None:
         """Forget plans, multipliers and warm starts."""
-        self._consensus_plan: FloatArray | None = None  # own z_i, (H, 2m)
+        self._own_plan: FloatArray | None = None  # own x_ii over t = 1..H, (H, 2m)
         self._own_inputs: FloatArray | None = None  # last solved u_ii sequence, (H, m)
         self._inputs_age = 0
         self._previous_lam: dict[int, FloatArray] = {}
@@ -216,6 +216,7 @@ class LocalController:
                 input_bounds_mps2=self._input_bounds,
                 r_sep_m=self._r_sep,
                 polygon_sides=self._flock.polygon_sides,
+                split_separation=self._admm.split_separation,
             )
             self._structures[members] = st
             self._workspaces[members] = QpWorkspace(self._backend)
@@ -223,20 +224,28 @@ class LocalController:
 
     # -- phase 0 -------------------------------------------------------------------------
     def warm_plan(self, state: FloatArray, reference_traj: FloatArray) -> FloatArray:
-        """(H, 2m) plan i announces: its shifted consensus plan, or a κ rollout at first."""
+        """(H, 2m) plan i announces: its own last plan x_ii shifted by one step and
+        extended with the terminal controller (33), (18); a braking rollout at first.
+
+        Linearising about the vehicles' own plans keeps the split separation
+        constraints feasible: the shifted plans of two neighbours satisfied the two
+        halves of the same half-space, so they are r_n apart (docs/paper-notes.md).
+        """
         h = self._flock.horizon
-        plan = self._consensus_plan
+        plan = self._own_plan
         if plan is not None:
-            # Shift by one step and extend with the terminal controller (33), (18).
             last = plan[-1]
             u = self._terminal.k @ (last - reference_traj[h - 1])
             nxt = self._model.a @ last + self._model.b @ _saturate(u, self._flock.max_accel_mps2)
             return np.vstack([plan[1:], nxt[None]])
-        out = np.empty((h, self._model.nx))
+        return self.braking_plan(np.asarray(state, dtype=float))
+
+    def braking_plan(self, state: FloatArray) -> FloatArray:
+        """(H, 2m) states of braking within ū from ``state`` and then holding still."""
+        out = np.empty((self._flock.horizon, self._model.nx))
         x = np.asarray(state, dtype=float)
-        for t in range(h):
-            u = _saturate(self._terminal.k @ (x - reference_traj[t]), self._flock.max_accel_mps2)
-            x = self._model.a @ x + self._model.b @ u
+        for t in range(self._flock.horizon):
+            x = self._model.a @ x + self._model.b @ brake_input(x, self._flock)
             out[t] = x
         return out
 
@@ -247,6 +256,7 @@ class LocalController:
         self._k = k
         self._state = np.asarray(state, dtype=float)
         self._warm = frozen_array(self.warm_plan(self._state, reference_traj))
+        self._own_plan = self._warm.copy()
         return [StateAnnouncement(self.vehicle, j, k, self._state, self._warm) for j in neighbours]
 
     # -- phase 1 -------------------------------------------------------------------------
@@ -287,6 +297,7 @@ class LocalController:
                     self._lam[a, :-1] = prev[1:]
                     self._lam[a, -1] = prev[-1]
         self._solved_inputs: FloatArray | None = None
+        self._fallback_inputs: FloatArray | None = None
         self._infeasible = 0
         self._solver_ms = 0.0
         self._solves = 0
@@ -329,11 +340,20 @@ class LocalController:
         self._solver_ms += sol.solve_ms
         self._solves += 1
         if sol.solved and sol.u is not None:
+            self._fallback_inputs = None
             self._plans = predict_states(st, self._data.x0, sol.u)
             self._solved_inputs = sol.u.reshape(d, st.horizon, self._flock.dim)[0].copy()
         else:
-            # Keep the last plans: an infeasible P_i adds no new opinion this iteration.
+            # Infeasible (reported and counted): the fallback plan violates the
+            # separation, obstacle and speed rows as little as it can within ū.
             self._infeasible += 1
+            qp = self.current_qp()
+            soft = np.isin(qp.row_kind, (RowKind.SEPARATION, RowKind.OBSTACLE, RowKind.VELOCITY))
+            relaxed = self._workspaces[d].solve_relaxed(qp, soft)
+            self._solver_ms += relaxed.solve_ms
+            if relaxed.u is not None:
+                self._plans = predict_states(st, self._data.x0, relaxed.u)
+                self._fallback_inputs = relaxed.u.reshape(d, st.horizon, self._flock.dim)[0].copy()
             self._solved_inputs = None
         return [
             PlanMessage(self.vehicle, j, self._k, self._iteration, frozen_array(self._plans[a]))
@@ -370,13 +390,19 @@ class LocalController:
     def finish_step(self) -> LocalResult:
         """u_i(k) from the last solve (line 11), or the fallback (33)/braking."""
         ubar = self._flock.max_accel_mps2
-        self._consensus_plan = self._z[0].copy()
         self._previous_lam = {j: self._lam[a].copy() for a, j in enumerate(self._members)}
         fallback = self._solved_inputs is None
         if not fallback:
             assert self._solved_inputs is not None
             u = self._solved_inputs[0]
             self._own_inputs = self._solved_inputs
+            self._own_plan = self._plans[0].copy()
+            self._inputs_age = 0
+        elif self._fallback_inputs is not None:
+            # The least-violating plan of the last iteration (still within ū).
+            u = self._fallback_inputs[0]
+            self._own_inputs = self._fallback_inputs
+            self._own_plan = self._plans[0].copy()
             self._inputs_age = 0
         else:
             u = self._fallback_input()
@@ -391,6 +417,7 @@ class LocalController:
         own = self._own_inputs
         if own is not None and self._inputs_age < own.shape[0] - 1:
             return own[self._inputs_age]
+        self._own_plan = self.braking_plan(self._state)
         return brake_input(self._state, self._flock)
 
 

@@ -124,12 +124,12 @@ class DmpcController:
         residuals: list[float] = []
         for iterations in range(1, self.admm.max_iterations + 1):  # noqa: B007
             for ctrl in self.controllers:
-                for msg in ctrl.solve():
-                    transport.send(msg)
+                for plan in ctrl.solve():
+                    transport.send(plan)
             for ctrl, inbox in zip(self.controllers, self._inboxes(transport), strict=True):
                 plans = [m for m in inbox if isinstance(m, PlanMessage)]
-                for msg in ctrl.average(plans):
-                    transport.send(msg)
+                for z in ctrl.average(plans):
+                    transport.send(z)
             residuals = []
             for ctrl, inbox in zip(self.controllers, self._inboxes(transport), strict=True):
                 zs = [m for m in inbox if isinstance(m, ConsensusMessage)]

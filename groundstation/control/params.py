@@ -58,10 +58,15 @@ class AdmmParams:
             runs the untightened controller. The relaxation α of (14) applies in both.
         warm_start_multipliers: Start each step from the shifted multipliers λ of the
             previous step instead of λ = 0 (Algorithm 1, line 4); see docs/paper-notes.md.
+        split_separation: Give each vehicle its own half of every linearised separation
+            constraint (split at the midpoint of the two plans) instead of the coupled
+            half-space, so that the executed inputs keep vehicles apart even when ADMM
+            stops before consensus; see docs/paper-notes.md.
     """
 
-    rho: float = 2.0
+    rho: float = 10.0
     max_iterations: int = 10
     epsilon: float = 0.1
     tightening: Tightening = "none"
     warm_start_multipliers: bool = True
+    split_separation: bool = True

@@ -77,6 +77,10 @@ class ProblemStructure:
         input_bounds_mps2: (H,) bound on ||u(s)||, s = 0..H-1 ((13) with tightening).
         r_sep_m: (H,) separation required at t = 1..H (r_n, or r_n - α at t = 1 by (14)).
         polygon_sides: Sides of the inscribed polygons.
+        split_separation: Split each linearised separation at the midpoint of the two
+            linearisation plans into one half-space per vehicle, r/2 on either side
+            (implies (6); keeps executed steps apart without consensus, see
+            docs/paper-notes.md). False: the coupled half-space ηᵀ(q_a - q_b) >= r.
     """
 
     model: DoubleIntegrator
@@ -89,6 +93,7 @@ class ProblemStructure:
     input_bounds_mps2: tuple[float, ...]
     r_sep_m: tuple[float, ...]
     polygon_sides: int
+    split_separation: bool = False
 
     @property
     def members(self) -> int:
@@ -295,6 +300,23 @@ def inequality_rows(
     for a, b in structure.pairs:
         eta = _unit_rows(plan[a] - plan[b], fallback=free_q[a] - free_q[b])  # (H, m)
         coeff = np.einsum("tm,tmv->tv", eta, gamma_q)  # ηᵀ S_q Γ_t, (H, H·m)
+        if structure.split_separation:
+            # ηᵀ(q_a - c) >= r/2 and ηᵀ(q_b - c) <= -r/2 with c the plans' midpoint.
+            mid = np.einsum("tm,tm->t", eta, 0.5 * (plan[a] + plan[b]))
+            block = np.zeros((2 * h, structure.nv))
+            block[:h, a * nu : (a + 1) * nu] = -coeff
+            block[h:, b * nu : (b + 1) * nu] = coeff
+            blocks.append(block)
+            uppers.append(
+                np.concatenate(
+                    [
+                        -0.5 * r_sep - mid + np.einsum("tm,tm->t", eta, free_q[a]),
+                        -0.5 * r_sep + mid - np.einsum("tm,tm->t", eta, free_q[b]),
+                    ]
+                )
+            )
+            kinds.append(np.full(2 * h, RowKind.SEPARATION, dtype=np.int8))
+            continue
         block = np.zeros((h, structure.nv))
         # (6): -ηᵀ(q_a - q_b) <= -r
         block[:, a * nu : (a + 1) * nu] = -coeff

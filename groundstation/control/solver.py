@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -83,12 +83,12 @@ class _ProxsuiteRestricted:
 
     def __init__(self, eps_abs: float) -> None:
         self._eps_abs = eps_abs
-        self._qp: object | None = None
+        self._qp: Any = None
         self._dims: tuple[int, int, int] = (0, 0, 0)
         self._solved_once = False
         self._h_id: int | None = None
 
-    def _create(self, nv: int, ne: int, capacity: int) -> object:
+    def _create(self, nv: int, ne: int, capacity: int) -> Any:
         import proxsuite
 
         dense = proxsuite.proxqp.dense
@@ -121,24 +121,24 @@ class _ProxsuiteRestricted:
             self._qp = self._create(nv, ne, capacity)
             self._dims = (nv, ne, capacity)
             self._solved_once = False
-            self._qp.init(qp.h, qp.g, qp.a_eq, qp.b_eq, c, lower, upper)  # type: ignore[attr-defined]
+            self._qp.init(qp.h, qp.g, qp.a_eq, qp.b_eq, c, lower, upper)
             self._h_id = id(qp.h)
         else:
             h = None if self._h_id == id(qp.h) else qp.h
-            self._qp.update(H=h, g=qp.g, A=qp.a_eq, b=qp.b_eq, C=c, l=lower, u=upper)  # type: ignore[attr-defined]
+            self._qp.update(H=h, g=qp.g, A=qp.a_eq, b=qp.b_eq, C=c, l=lower, u=upper)
             self._h_id = id(qp.h)
         solver = self._qp
         if self._solved_once:
-            solver.settings.initial_guess = (  # type: ignore[attr-defined]
+            solver.settings.initial_guess = (
                 proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             )
-        solver.solve()  # type: ignore[attr-defined]
+        solver.solve()
         self._solved_once = True
-        status = solver.results.info.status  # type: ignore[attr-defined]
-        iters = int(solver.results.info.iter)  # type: ignore[attr-defined]
+        status = solver.results.info.status
+        iters = int(solver.results.info.iter)
         out = proxsuite.proxqp.QPSolverOutput
         if status == out.PROXQP_SOLVED:
-            return SolveStatus.SOLVED, np.array(solver.results.x), iters  # type: ignore[attr-defined]
+            return SolveStatus.SOLVED, np.array(solver.results.x), iters
         if status in (out.PROXQP_PRIMAL_INFEASIBLE, out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE):
             # The next instance starts cold: a warm start from an infeasible iterate is poor.
             self._qp = None
@@ -159,7 +159,7 @@ class _DaqpRestricted:
 
     def __init__(self, eps_abs: float) -> None:
         self._eps_abs = eps_abs
-        self._model: object | None = None
+        self._model: Any = None
         self._dims: tuple[int, int, int] = (0, 0, 0)
         self._held: tuple[object, ...] = ()  # arrays of the current setup (kept alive)
         self._rows = np.zeros(0, dtype=np.int64)
@@ -200,14 +200,14 @@ class _DaqpRestricted:
             self._model = model
             self._dims = (nv, ne, capacity)
         elif same_rows:
-            self._model.update(f=np.array(qp.g))  # type: ignore[attr-defined]
+            self._model.update(f=np.array(qp.g))
         else:
             a, upper, lower, _ = self._pack(qp, rows, capacity)
             h = None if self._held and self._held[0] is qp.h else np.array(qp.h)
-            self._model.update(H=h, f=np.array(qp.g), A=a, bupper=upper, blower=lower)  # type: ignore[attr-defined]
+            self._model.update(H=h, f=np.array(qp.g), A=a, bupper=upper, blower=lower)
         self._held = held
         self._rows = rows.copy()
-        x, _, flag, info = self._model.solve()  # type: ignore[attr-defined]
+        x, _, flag, info = self._model.solve()
         iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
         if flag in (1, 2):  # 2: soft optimal
             return SolveStatus.SOLVED, np.array(x, dtype=float), iters
@@ -250,6 +250,38 @@ class QpWorkspace:
         self._previous: np.ndarray | None = None
         self._working: np.ndarray | None = None
         self._rows_of: object | None = None
+
+    def solve_relaxed(self, qp: QpMatrices, soft: np.ndarray) -> QpSolution:
+        """Solve ``qp`` with the rows in ``soft`` allowed to be violated, minimally.
+
+        DAQP's soft constraints (sense 8) penalise the violation; the hard rows (input
+        bounds, terminal equalities) still hold. This is the fallback for an
+        infeasible instance: a plan that violates the soft rows as little as it can.
+        Does not touch the warm start of :meth:`solve`.
+        """
+        import daqp
+
+        start = time.perf_counter()
+        ne = qp.a_eq.shape[0]
+        a = np.vstack([qp.a_eq, qp.c])
+        upper = np.concatenate([qp.b_eq, qp.c_upper])
+        lower = np.concatenate([qp.b_eq, np.full(qp.c.shape[0], -_INF)])
+        sense = np.zeros(a.shape[0], dtype=np.int32)
+        sense[:ne] = 5
+        sense[ne:][np.asarray(soft, dtype=bool)] = 8
+        x, _, flag, info = daqp.solve(np.array(qp.h), np.array(qp.g), a, upper, lower, sense)
+        ok = flag in (1, 2)
+        u = np.array(x, dtype=float) if ok else None
+        slack = qp.c @ u - qp.c_upper if (u is not None and qp.c.shape[0]) else np.zeros(1)
+        return QpSolution(
+            status=SolveStatus.SOLVED if ok else SolveStatus.INFEASIBLE,
+            u=u,
+            iterations=int(info.get("iterations", 0)) if isinstance(info, dict) else 0,
+            rounds=1,
+            working_rows=qp.c.shape[0],
+            solve_ms=1e3 * (time.perf_counter() - start),
+            max_violation=float(slack.max()) if u is not None else float("inf"),
+        )
 
     def reset(self) -> None:
         """Forget the warm start and working set."""
