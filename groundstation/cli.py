@@ -1,0 +1,310 @@
+"""Command line: ``groundstation simulate | montecarlo | plot | scenarios``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from groundstation import __version__
+from groundstation.control.factory import CONTROLLERS, make_controller
+from groundstation.control.model import (
+    DoubleIntegrator,
+    assumption2_holds,
+    assumption2_message,
+    lemma1_bounds,
+)
+from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.errors import GroundStationError
+
+
+def _console(stderr: bool = False) -> Console:
+    return Console(stderr=stderr, highlight=False, soft_wrap=True)
+
+
+def _progress(console: Console) -> Progress:
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=True,
+    )
+
+
+def paper_warnings(flock: FlockParams, admm: AdmmParams) -> list[str]:
+    """What the configuration contradicts in the paper's assumptions (Lemma 1, Assumption 2)."""
+    out: list[str] = []
+    bounds = lemma1_bounds(DoubleIntegrator(flock.dim, flock.sample_time_s), admm.epsilon)
+    if not bounds.feasible_for(flock.max_accel_mps2):
+        msg = (
+            f"Lemma 1 at ε = {admm.epsilon:g}, T_s = {flock.sample_time_s:g} s gives "
+            f"η1 = {bounds.eta1_mps2:.3g} and η2 = {bounds.eta2_mps2:.3g} m/s² against "
+            f"ū = {flock.max_accel_mps2:g}: the tightened input set (13) is empty"
+        )
+        if admm.tightening == "lemma1":
+            out.append(msg + '; set admm.tightening = "none" to run the untightened controller')
+        else:
+            out.append(msg + '; running the untightened controller (admm.tightening = "none")')
+    if not assumption2_holds(flock):
+        out.append(assumption2_message(flock))
+    return out
+
+
+def _cmd_scenarios(_: argparse.Namespace) -> int:
+    from sim.scenario import builtin_scenarios, load_builtin
+
+    table = Table(title="Built-in scenarios")
+    for col in ("name", "n", "dim", "steps", "T_s [s]", "H", "obstacles"):
+        table.add_column(col)
+    for name in builtin_scenarios():
+        sc = load_builtin(name)
+        table.add_row(
+            name,
+            str(sc.initial_state.n),
+            str(sc.flock.dim),
+            str(sc.steps),
+            f"{sc.flock.sample_time_s:g}",
+            str(sc.flock.horizon),
+            str(len(sc.obstacles)),
+        )
+    _console().print(table)
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from groundstation.log.mcap_log import FlightLogWriter, run_metadata
+    from sim.runner import run_scenario
+    from sim.scenario import resolve_scenario, with_overrides
+
+    out = _console()
+    err = _console(stderr=True)
+    sc = resolve_scenario(args.scenario)
+    sc = with_overrides(sc, steps=args.steps, seed=args.seed, epsilon=args.epsilon)
+    if args.controller == "dmpc":
+        for w in paper_warnings(sc.flock, sc.admm):
+            err.print(f"[bold]warning:[/bold] {w}")
+    ctrl = make_controller(args.controller, sc.flock, sc.admm, sc.initial_state.n)
+    writer = None
+    if args.log is not None:
+        args.log.parent.mkdir(parents=True, exist_ok=True)
+        meta = run_metadata(
+            scenario=sc.name,
+            controller=ctrl.name,
+            flock=sc.flock,
+            n=sc.initial_state.n,
+            admm=sc.admm if ctrl.name == "dmpc" else None,
+            extra={"seed": str(sc.seed)},
+        )
+        writer = FlightLogWriter(args.log, metadata=meta)
+    try:
+        with _progress(err) as progress:
+            task = progress.add_task(f"{sc.name} / {ctrl.name}", total=sc.steps)
+
+            def on_step(record: object) -> None:
+                if writer is not None:
+                    writer.write_step(record)  # type: ignore[arg-type]
+                progress.advance(task)
+
+            result = run_scenario(sc, ctrl, on_step=on_step)
+    finally:
+        if writer is not None:
+            writer.close()
+    alpha = lemma1_bounds(DoubleIntegrator(sc.flock.dim, sc.flock.sample_time_s), sc.admm.epsilon)
+    out.print(summary_table(result, alpha.alpha_m if ctrl.name == "dmpc" else 0.0))
+    if args.log is not None:
+        out.print(f"log: {args.log}")
+    if args.plots is not None:
+        from groundstation.log.mcap_log import flight_log_from_records, read_flight_log
+        from groundstation.plots import plot_flight_log
+
+        log = (
+            read_flight_log(args.log)
+            if args.log is not None
+            else flight_log_from_records(
+                result.records,
+                run_metadata(
+                    scenario=sc.name, controller=ctrl.name, flock=sc.flock, n=sc.initial_state.n
+                ),
+            )
+        )
+        for path in plot_flight_log(log, args.plots):
+            out.print(f"plot: {path}")
+    return 0
+
+
+def summary_table(result: object, alpha_m: float) -> Table:
+    """The run summary printed by ``simulate``."""
+    from groundstation.control.metrics import summarize
+    from sim.runner import RunResult
+
+    assert isinstance(result, RunResult)
+    sc = result.scenario
+    f = sc.flock
+    met = summarize(result.records, f, alpha_m=alpha_m)
+    table = Table(title=f"{sc.name}: {result.controller_name}, {met.steps} steps")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    table.add_column("bound", justify="right")
+    rows = [
+        ("min separation [m]", f"{met.min_separation_m:.3f}", f">= {f.r_sep_m - alpha_m:.3f}"),
+        ("separation violations", str(met.separation_violations), "0"),
+        ("min obstacle clearance [m]", f"{met.min_obstacle_clearance_m:.3f}", ">= 0"),
+        ("max speed [m/s]", f"{met.max_speed_mps:.3f}", f"<= {f.max_speed_mps:g}"),
+        ("max input [m/s²]", f"{met.max_input_mps2:.3f}", f"<= {f.max_accel_mps2:g}"),
+        ("tracking error e(k), final", f"{met.final_tracking_error:.3f}", ""),
+        ("tracking error, last 20 %", f"{met.tail_tracking_error:.3f}", ""),
+        ("deviation energy v(k), mean [m²]", f"{met.mean_deviation_energy:.3f}", ""),
+        ("edges |E(k)|, mean", f"{met.mean_edges:.2f}", ""),
+        ("ADMM iterations, mean / max", f"{met.mean_iterations:.2f} / {met.max_iterations}", ""),
+        ("ADMM residual, max", f"{met.max_residual:.3g}", ""),
+        ("fallbacks / infeasible QPs", f"{met.total_fallbacks} / {met.total_infeasible}", ""),
+        (
+            "compute per step, median / p95 [ms]",
+            f"{met.median_compute_ms:.1f} / {met.p95_compute_ms:.1f}",
+            "",
+        ),
+        ("solver per step, median [ms]", f"{met.median_solver_ms:.1f}", ""),
+    ]
+    for row in rows:
+        table.add_row(*row)
+    return table
+
+
+def _cmd_montecarlo(args: argparse.Namespace) -> int:
+    from groundstation.montecarlo import Case, RunSummary, monte_carlo, paper_cases, write_summary
+    from groundstation.plots import plot_monte_carlo
+    from sim.scenario import resolve_scenario
+
+    out = _console()
+    err = _console(stderr=True)
+    sc = resolve_scenario(args.scenario)
+    steps = args.steps or sc.steps
+    cases = [c for c in paper_cases(tuple(args.epsilons)) if c.controller in args.controllers]
+    if not cases:
+        raise GroundStationError("no controller selected")
+    total = len(cases) * args.runs
+    with _progress(err) as progress:
+        task = progress.add_task("runs", total=total)
+
+        def tick(s: RunSummary) -> None:
+            progress.update(task, advance=1, description=f"{s.label} seed {s.seed}")
+
+        summaries, curves, t_s = monte_carlo(
+            sc, cases, args.runs, steps, jobs=args.jobs, first_seed=args.first_seed, progress=tick
+        )
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_summary(summaries, curves, t_s, args.out / "montecarlo.json")
+    write_summary(summaries, curves, t_s, args.out / "montecarlo.csv")
+    paths = plot_monte_carlo(curves, t_s, args.out)
+    table = Table(title=f"Monte Carlo: {args.runs} runs × {steps} steps of {sc.name}")
+    for col in (
+        "case",
+        "e(k) last 20 %",
+        "v(k) mean",
+        "|E| mean",
+        "min sep [m]",
+        "violations",
+        "fallbacks",
+    ):
+        table.add_column(col, justify="right")
+    by_case: dict[str, list[RunSummary]] = {}
+    for s in summaries:
+        by_case.setdefault(s.label, []).append(s)
+    for case in cases:
+        rows = by_case.get(case.label, [])
+        if not rows:
+            continue
+        table.add_row(
+            case.label,
+            f"{sum(r.tail_tracking_error for r in rows) / len(rows):.3f}",
+            f"{sum(r.mean_deviation_energy for r in rows) / len(rows):.3f}",
+            f"{sum(r.mean_edges for r in rows) / len(rows):.2f}",
+            f"{min(r.min_separation_m for r in rows):.3f}",
+            str(sum(r.separation_violations for r in rows)),
+            str(sum(r.total_fallbacks for r in rows)),
+        )
+    out.print(table)
+    out.print(f"summary: {args.out / 'montecarlo.json'}, {args.out / 'montecarlo.csv'}")
+    for p in paths:
+        out.print(f"plot: {p}")
+    _ = Case
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from groundstation.log.mcap_log import read_flight_log
+    from groundstation.plots import plot_experiment, plot_flight_log
+
+    log = read_flight_log(args.log)
+    out_dir = args.out or args.log.with_suffix("")
+    paths = plot_flight_log(log, out_dir)
+    if args.experiment:
+        paths += plot_experiment(log, out_dir)
+    for p in paths:
+        _console().print(f"plot: {p}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``groundstation`` command."""
+    parser = argparse.ArgumentParser(
+        prog="groundstation", description="Flocking ground station (DMPC with consensus ADMM)."
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate", help="run a scenario in the double-integrator simulator")
+    p.add_argument("scenario", help="built-in scenario name (see 'scenarios') or a TOML file")
+    p.add_argument("--controller", choices=CONTROLLERS, default="dmpc")
+    p.add_argument("--steps", type=int, default=None, help="override the scenario's steps")
+    p.add_argument("--seed", type=int, default=None, help="override the random placement seed")
+    p.add_argument("--epsilon", type=float, default=None, help="override the ADMM ε of (12)")
+    p.add_argument("--log", type=Path, default=None, help="write the run as an MCAP file")
+    p.add_argument("--plots", type=Path, default=None, help="write Figs. 1-5 into this folder")
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("montecarlo", help="compare controllers over random runs (Figs. 6-8)")
+    p.add_argument("--scenario", default="paper")
+    p.add_argument("--runs", type=int, default=100)
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--epsilons", type=float, nargs="+", default=[0.1, 0.5, 1.0])
+    p.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=list(CONTROLLERS))
+    p.add_argument("--jobs", type=int, default=1, help="worker processes")
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("runs/montecarlo"))
+    p.set_defaults(func=_cmd_montecarlo)
+
+    p = sub.add_parser("plot", help="the paper's figures from a flight log")
+    p.add_argument("log", type=Path)
+    p.add_argument("--out", type=Path, default=None, help="folder (default: next to the log)")
+    p.add_argument("--experiment", action="store_true", help="also Figs. 11-14")
+    p.set_defaults(func=_cmd_plot)
+
+    p = sub.add_parser("scenarios", help="list the built-in scenarios")
+    p.set_defaults(func=_cmd_scenarios)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except GroundStationError as e:
+        _console(stderr=True).print(f"[bold red]error:[/bold red] {e}")
+        return 2
+    except KeyboardInterrupt:
+        _console(stderr=True).print("interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
