@@ -32,9 +32,10 @@ from groundstation.control.problem import (
     QpMatrices,
     RowKind,
     build_qp,
+    consensus_linear_term,
     equality_rows,
     inequality_rows,
-    linear_term,
+    linear_term_base,
     predict_states,
 )
 from groundstation.control.solver import Backend, QpWorkspace
@@ -191,9 +192,7 @@ class LocalController:
 
     def reset(self) -> None:
         """Forget plans, multipliers and warm starts."""
-        self._own_plan: FloatArray | None = None  # own x_ii over t = 1..H, (H, 2m)
-        self._own_inputs: FloatArray | None = None  # last solved u_ii sequence, (H, m)
-        self._inputs_age = 0
+        self._own_inputs: FloatArray | None = None  # u_ii of the plan applied last, (H, m)
         self._previous_lam: dict[int, FloatArray] = {}
         for ws in self._workspaces.values():
             ws.reset()
@@ -217,37 +216,48 @@ class LocalController:
                 r_sep_m=self._r_sep,
                 polygon_sides=self._flock.polygon_sides,
                 split_separation=self._admm.split_separation,
+                relax_to_plan=True,
+                soft_targets=True,
             )
             self._structures[members] = st
             self._workspaces[members] = QpWorkspace(self._backend)
         return st
 
     # -- phase 0 -------------------------------------------------------------------------
-    def warm_plan(self, state: FloatArray, reference_traj: FloatArray) -> FloatArray:
-        """(H, 2m) plan i announces: its own last plan x_ii shifted by one step and
-        extended with the terminal controller (33), (18); a braking rollout at first.
+    def warm_plan(
+        self, state: FloatArray, reference_traj: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """(states (H, 2m), inputs (H, m)) of the plan i announces and falls back on.
 
-        Linearising about the vehicles' own plans keeps the split separation
-        constraints feasible: the shifted plans of two neighbours satisfied the two
-        halves of the same half-space, so they are r_n apart (docs/paper-notes.md).
+        The inputs of its last plan shifted by one step (33), each kept inside the
+        input polygon and the next speed inside the speed polygon, then the terminal
+        input κ (7f), rolled out from the measured state; braking within ū when there
+        is no plan yet. So the warm plan satisfies (7d), (7e) and (7f) of this step's
+        problem, and with ``relax_to_plan`` its separation rows too: P_i has a feasible
+        point (docs/paper-notes.md).
         """
-        h = self._flock.horizon
-        plan = self._own_plan
-        if plan is not None:
-            last = plan[-1]
-            u = self._terminal.k @ (last - reference_traj[h - 1])
-            nxt = self._model.a @ last + self._model.b @ _saturate(u, self._flock.max_accel_mps2)
-            return np.vstack([plan[1:], nxt[None]])
-        return self.braking_plan(np.asarray(state, dtype=float))
-
-    def braking_plan(self, state: FloatArray) -> FloatArray:
-        """(H, 2m) states of braking within ū from ``state`` and then holding still."""
-        out = np.empty((self._flock.horizon, self._model.nx))
-        x = np.asarray(state, dtype=float)
-        for t in range(self._flock.horizon):
-            x = self._model.a @ x + self._model.b @ brake_input(x, self._flock)
-            out[t] = x
-        return out
+        h, m = self._flock.horizon, self._flock.dim
+        off = self.structure(1).polytope.offset
+        vmax = off * self._flock.max_speed_mps
+        model, k = self._model, self._terminal.k
+        states = np.empty((h, model.nx))
+        inputs = np.empty((h, m))
+        x = np.asarray(state, dtype=float).copy()
+        prev = self._own_inputs
+        for t in range(h):
+            if t == h - 1:
+                u = k @ (x - reference_traj[h - 1])  # (7f), unbounded like the QP's
+            else:
+                umax = off * self._input_bounds[t]
+                if prev is not None:
+                    u = prev[t + 1] if t + 1 < h - 1 else k @ (x - reference_traj[t])
+                else:
+                    u = brake_input(x, self._flock)
+                u = _govern(u, x[m:], umax, vmax, self._flock.sample_time_s)
+            x = model.a @ x + model.b @ u
+            states[t] = x
+            inputs[t] = u
+        return states, inputs
 
     def announce(
         self, k: int, state: FloatArray, reference_traj: FloatArray, neighbours: Sequence[int]
@@ -255,8 +265,8 @@ class LocalController:
         """Messages with x_i(k) and the warm plan for each neighbour (line 5)."""
         self._k = k
         self._state = np.asarray(state, dtype=float)
-        self._warm = frozen_array(self.warm_plan(self._state, reference_traj))
-        self._own_plan = self._warm.copy()
+        warm, self._warm_inputs = self.warm_plan(self._state, reference_traj)
+        self._warm = frozen_array(warm)
         return [StateAnnouncement(self.vehicle, j, k, self._state, self._warm) for j in neighbours]
 
     # -- phase 1 -------------------------------------------------------------------------
@@ -285,8 +295,9 @@ class LocalController:
             obstacle_radius_m=obstacle_radius_m,
         )
         a_eq, b_eq = equality_rows(st, self._data)
-        c, c_upper, kinds = inequality_rows(st, self._data)
-        self._fixed = (a_eq, b_eq, c, c_upper, kinds)
+        c, c_upper, kinds, soft = inequality_rows(st, self._data)
+        self._fixed = (a_eq, b_eq, c, c_upper, kinds, soft)
+        self._g_base = linear_term_base(st, self._data)
         self._plans = z.copy()  # X_i: last solved plans of every member
         self._z = z.copy()
         self._lam = np.zeros_like(z)  # Algorithm 1, line 4
@@ -306,17 +317,9 @@ class LocalController:
     def current_qp(self) -> QpMatrices:
         """The QP of the next solve (only g differs from the previous one)."""
         st = self.structure(len(self._members))
-        data = ProblemData(
-            x0=self._data.x0,
-            reference=self._data.reference,
-            z=self._z,
-            lam=self._lam,
-            plan_position_m=self._data.plan_position_m,
-            obstacle_position_m=self._data.obstacle_position_m,
-            obstacle_radius_m=self._data.obstacle_radius_m,
-        )
-        a_eq, b_eq, c, c_upper, kinds = self._fixed
-        return QpMatrices(st.hessian, linear_term(st, data), a_eq, b_eq, c, c_upper, kinds)
+        a_eq, b_eq, c, c_upper, kinds, soft = self._fixed
+        g = consensus_linear_term(st, self._g_base, self._z, self._lam)
+        return QpMatrices(st.hessian, g, a_eq, b_eq, c, c_upper, kinds, soft)
 
     def current_data(self) -> ProblemData:
         """The instance data of the next solve (for tests and :func:`build_qp`)."""
@@ -392,33 +395,27 @@ class LocalController:
         ubar = self._flock.max_accel_mps2
         self._previous_lam = {j: self._lam[a].copy() for a, j in enumerate(self._members)}
         fallback = self._solved_inputs is None
-        if not fallback:
-            assert self._solved_inputs is not None
-            u = self._solved_inputs[0]
-            self._own_inputs = self._solved_inputs
-            self._own_plan = self._plans[0].copy()
-            self._inputs_age = 0
+        if self._solved_inputs is not None:
+            inputs = self._solved_inputs
         elif self._fallback_inputs is not None:
-            # The least-violating plan of the last iteration (still within ū).
-            u = self._fallback_inputs[0]
-            self._own_inputs = self._fallback_inputs
-            self._own_plan = self._plans[0].copy()
-            self._inputs_age = 0
+            inputs = self._fallback_inputs  # least-violating plan, within ū
         else:
-            u = self._fallback_input()
-        u = _saturate(u, ubar)
+            inputs = self._warm_inputs  # the shifted previous plan (33) or braking
+        self._own_inputs = inputs
+        u = _saturate(inputs[0], ubar)
         return LocalResult(
             frozen_array(u), fallback, self._infeasible, self._solver_ms, self._solves
         )
 
-    def _fallback_input(self) -> FloatArray:
-        """The next input of the last solved plan (33), or braking within ū when none is left."""
-        self._inputs_age += 1
-        own = self._own_inputs
-        if own is not None and self._inputs_age < own.shape[0] - 1:
-            return own[self._inputs_age]
-        self._own_plan = self.braking_plan(self._state)
-        return brake_input(self._state, self._flock)
+
+def _govern(u: np.ndarray, p: np.ndarray, umax: float, vmax: float, ts: float) -> np.ndarray:
+    """``u`` scaled into ||u|| <= umax, then changed so that ||p + T_s u|| <= vmax if it can."""
+    u = _saturate(u, umax)
+    nxt = p + ts * u
+    speed = float(np.linalg.norm(nxt))
+    if speed <= vmax:
+        return u
+    return _saturate((nxt * (vmax / speed) - p) / ts, umax)
 
 
 def brake_input(state: FloatArray, flock: FlockParams) -> FloatArray:

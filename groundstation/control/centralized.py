@@ -68,6 +68,8 @@ class CentralizedController:
             input_bounds_mps2=tuple(float(b) for b in bounds),
             r_sep_m=(flock.r_sep_m,) * flock.horizon,
             polygon_sides=flock.polygon_sides,
+            relax_to_plan=True,
+            soft_targets=True,
         )
         self._workspace = QpWorkspace(backend)
         self.reset()
@@ -121,7 +123,11 @@ class CentralizedController:
             u, fallback = self._fallback(x0)
             infeasible = 1
         norms = np.linalg.norm(u, axis=1, keepdims=True)
-        u = np.where(norms > self.flock.max_accel_mps2, u * self.flock.max_accel_mps2 / norms, u)
+        u = np.where(
+            norms > self.flock.max_accel_mps2,
+            u * self.flock.max_accel_mps2 / np.maximum(norms, 1e-300),
+            u,
+        )
         stats = ControlStats(
             iterations=1,
             residual=0.0,

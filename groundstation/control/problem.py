@@ -46,6 +46,7 @@ class QpMatrices:
         c: (ni, nv) inequality matrix.
         c_upper: (ni,) inequality right-hand side.
         row_kind: (ni,) :class:`RowKind` of every inequality row.
+        soft: (ni,) rows the solver may violate at a (quadratic) penalty; empty = none.
     """
 
     h: FloatArray
@@ -55,6 +56,7 @@ class QpMatrices:
     c: FloatArray
     c_upper: FloatArray
     row_kind: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
+    soft: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     @property
     def nv(self) -> int:
@@ -81,6 +83,9 @@ class ProblemStructure:
             linearisation plans into one half-space per vehicle, r/2 on either side
             (implies (6); keeps executed steps apart without consensus, see
             docs/paper-notes.md). False: the coupled half-space ηᵀ(q_a - q_b) >= r.
+        relax_to_plan: Bound the separation and obstacle rows hard by what the
+            linearisation plan achieves where that is less than required, and ask for the
+            full distance with a soft row (docs/paper-notes.md): the plan stays feasible.
     """
 
     model: DoubleIntegrator
@@ -94,6 +99,8 @@ class ProblemStructure:
     r_sep_m: tuple[float, ...]
     polygon_sides: int
     split_separation: bool = False
+    relax_to_plan: bool = False
+    soft_targets: bool = False
 
     @property
     def members(self) -> int:
@@ -229,19 +236,33 @@ class ProblemData:
 def linear_term(structure: ProblemStructure, data: ProblemData) -> FloatArray:
     """g of the augmented cost (10): tracking, multiplier and penalty parts.
 
-    Only this vector changes between ADMM iterations of one step.
+    Only this vector changes between ADMM iterations of one step; the part that does
+    not depend on Z and λ is :func:`linear_term_base`.
     """
+    return consensus_linear_term(structure, linear_term_base(structure, data), data.z, data.lam)
+
+
+def linear_term_base(structure: ProblemStructure, data: ProblemData) -> FloatArray:
+    """(d, H·m) part of g fixed within a step: Γᵀ(2w Q̄ (Φx0 - X_r) + ρ Φx0)."""
     phi, gamma = structure.condensed
     qbar, _ = structure.stage_weight_blocks
-    xr = data.reference[1:].reshape(-1)
-    out = np.empty(structure.nv)
-    for a, w in enumerate(structure.weights):
-        free = phi @ data.x0[a]
-        rhs = 2.0 * w * (qbar @ (free - xr))
-        if structure.rho > 0.0:
-            rhs += data.lam[a].reshape(-1) + structure.rho * (free - data.z[a].reshape(-1))
-        out[a * structure.nu : (a + 1) * structure.nu] = gamma.T @ rhs
-    return out
+    free = data.x0 @ phi.T  # (d, H·2m)
+    weights = np.asarray(structure.weights)[:, None]
+    rhs = 2.0 * weights * ((free - data.reference[1:].reshape(1, -1)) @ qbar)
+    if structure.rho > 0.0:
+        rhs += structure.rho * free
+    return rhs @ gamma
+
+
+def consensus_linear_term(
+    structure: ProblemStructure, base: FloatArray, z: FloatArray, lam: FloatArray
+) -> FloatArray:
+    """g = base + Γᵀ(λ - ρZ) of (10), flattened to (d·H·m,)."""
+    if structure.rho <= 0.0:
+        return base.reshape(-1).copy()
+    _, gamma = structure.condensed
+    d = structure.members
+    return (base + (lam.reshape(d, -1) - structure.rho * z.reshape(d, -1)) @ gamma).reshape(-1)
 
 
 def equality_rows(structure: ProblemStructure, data: ProblemData) -> tuple[FloatArray, FloatArray]:
@@ -260,8 +281,8 @@ def equality_rows(structure: ProblemStructure, data: ProblemData) -> tuple[Float
 
 def inequality_rows(
     structure: ProblemStructure, data: ProblemData
-) -> tuple[FloatArray, FloatArray, np.ndarray]:
-    """(C, c_upper, row_kind) for (7d), (7e)/(13), (6)/(14) and (16).
+) -> tuple[FloatArray, FloatArray, np.ndarray, np.ndarray]:
+    """(C, c_upper, row_kind, soft) for (7d), (7e)/(13), (6)/(14) and (16).
 
     The separation and obstacle rows are the half-spaces ηᵀ(q_a - q_b) >= r with η
     the unit direction between the linearisation plans: an inner approximation.
@@ -275,6 +296,7 @@ def inequality_rows(
     blocks: list[np.ndarray] = []
     uppers: list[np.ndarray] = []
     kinds: list[np.ndarray] = []
+    softs: list[np.ndarray] = []
 
     for a in range(d):
         block = np.zeros((vel_rows.shape[0] + in_rows.shape[0], structure.nv))
@@ -292,38 +314,70 @@ def inequality_rows(
                 ]
             )
         )
+        softs.append(np.zeros(block.shape[0], dtype=bool))
 
     # Free (input-independent) positions of every member over t = 1..H: (d, H, m).
     free_q = np.einsum("tmx,ax->atm", phi_q, data.x0)
     plan = data.plan_position_m
     r_sep = np.asarray(structure.r_sep_m)
+
+    def emit(
+        block: np.ndarray, const: np.ndarray, r: np.ndarray, achieved: np.ndarray, kind: RowKind
+    ) -> None:
+        """Rows ``block U + const >= r``, stored as ``-block U <= const - r``.
+
+        With ``relax_to_plan`` the hard bound is min(r, what the linearisation plan
+        achieves), so that plan stays feasible, and a soft row asks for the full r.
+        """
+        r_hard = np.minimum(r, achieved) if structure.relax_to_plan else r
+        blocks.append(-block)
+        uppers.append(const - r_hard)
+        kinds.append(np.full(block.shape[0], kind, dtype=np.int8))
+        softs.append(np.zeros(block.shape[0], dtype=bool))
+        short = r_hard < r - 1e-12
+        if short.any() and structure.soft_targets:
+            blocks.append(-block[short])
+            uppers.append((const - r)[short])
+            kinds.append(np.full(int(short.sum()), kind, dtype=np.int8))
+            softs.append(np.ones(int(short.sum()), dtype=bool))
+
     for a, b in structure.pairs:
         eta = _unit_rows(plan[a] - plan[b], fallback=free_q[a] - free_q[b])  # (H, m)
         coeff = np.einsum("tm,tmv->tv", eta, gamma_q)  # ηᵀ S_q Γ_t, (H, H·m)
+        achieved = np.einsum("tm,tm->t", eta, plan[a] - plan[b])
         if structure.split_separation:
-            # ηᵀ(q_a - c) >= r/2 and ηᵀ(q_b - c) <= -r/2 with c the plans' midpoint.
+            # ηᵀ(q_a - c) >= r/2 and -ηᵀ(q_b - c) >= r/2, c the plans' midpoint.
             mid = np.einsum("tm,tm->t", eta, 0.5 * (plan[a] + plan[b]))
-            block = np.zeros((2 * h, structure.nv))
-            block[:h, a * nu : (a + 1) * nu] = -coeff
-            block[h:, b * nu : (b + 1) * nu] = coeff
-            blocks.append(block)
-            uppers.append(
-                np.concatenate(
-                    [
-                        -0.5 * r_sep - mid + np.einsum("tm,tm->t", eta, free_q[a]),
-                        -0.5 * r_sep + mid - np.einsum("tm,tm->t", eta, free_q[b]),
-                    ]
-                )
+            own = np.zeros((h, structure.nv))
+            own[:, a * nu : (a + 1) * nu] = coeff
+            emit(
+                own,
+                np.einsum("tm,tm->t", eta, free_q[a]) - mid,
+                0.5 * r_sep,
+                0.5 * achieved,
+                RowKind.SEPARATION,
             )
-            kinds.append(np.full(2 * h, RowKind.SEPARATION, dtype=np.int8))
+            other = np.zeros((h, structure.nv))
+            other[:, b * nu : (b + 1) * nu] = -coeff
+            emit(
+                other,
+                mid - np.einsum("tm,tm->t", eta, free_q[b]),
+                0.5 * r_sep,
+                0.5 * achieved,
+                RowKind.SEPARATION,
+            )
             continue
-        block = np.zeros((h, structure.nv))
-        # (6): -ηᵀ(q_a - q_b) <= -r
-        block[:, a * nu : (a + 1) * nu] = -coeff
-        block[:, b * nu : (b + 1) * nu] = coeff
-        blocks.append(block)
-        uppers.append(-r_sep + np.einsum("tm,tm->t", eta, free_q[a] - free_q[b]))
-        kinds.append(np.full(h, RowKind.SEPARATION, dtype=np.int8))
+        # (6): ηᵀ(q_a - q_b) >= r
+        pair = np.zeros((h, structure.nv))
+        pair[:, a * nu : (a + 1) * nu] = coeff
+        pair[:, b * nu : (b + 1) * nu] = -coeff
+        emit(
+            pair,
+            np.einsum("tm,tm->t", eta, free_q[a] - free_q[b]),
+            r_sep,
+            achieved,
+            RowKind.SEPARATION,
+        )
 
     n_obs = data.obstacle_position_m.shape[0]
     for o in range(n_obs):
@@ -332,20 +386,26 @@ def inequality_rows(
             eta = _unit_rows(plan[a] - q_o, fallback=free_q[a] - q_o)
             coeff = np.einsum("tm,tmv->tv", eta, gamma_q)
             block = np.zeros((h, structure.nv))
-            block[:, a * nu : (a + 1) * nu] = -coeff
-            blocks.append(block)
-            # (16): -ηᵀ(q_a - q_o) <= -r_o
-            uppers.append(-data.obstacle_radius_m[o] + np.einsum("tm,tm->t", eta, free_q[a] - q_o))
-            kinds.append(np.full(h, RowKind.OBSTACLE, dtype=np.int8))
+            block[:, a * nu : (a + 1) * nu] = coeff
+            # (16): ηᵀ(q_a - q_o) >= r_o
+            achieved = np.einsum("tm,tm->t", eta, plan[a] - q_o)
+            radius = np.full(h, data.obstacle_radius_m[o])
+            emit(
+                block,
+                np.einsum("tm,tm->t", eta, free_q[a] - q_o),
+                radius,
+                achieved,
+                RowKind.OBSTACLE,
+            )
 
     c = np.vstack(blocks) if blocks else np.zeros((0, structure.nv))
-    return c, np.concatenate(uppers), np.concatenate(kinds)
+    return c, np.concatenate(uppers), np.concatenate(kinds), np.concatenate(softs)
 
 
 def build_qp(structure: ProblemStructure, data: ProblemData) -> QpMatrices:
     """The whole QP of Problem 2 (or Problem 1) for one instance, from scratch."""
     a_eq, b_eq = equality_rows(structure, data)
-    c, c_upper, kinds = inequality_rows(structure, data)
+    c, c_upper, kinds, soft = inequality_rows(structure, data)
     return QpMatrices(
         h=structure.hessian,
         g=linear_term(structure, data),
@@ -354,6 +414,7 @@ def build_qp(structure: ProblemStructure, data: ProblemData) -> QpMatrices:
         c=c,
         c_upper=c_upper,
         row_kind=kinds,
+        soft=soft,
     )
 
 

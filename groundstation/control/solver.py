@@ -86,7 +86,7 @@ class _ProxsuiteRestricted:
         self._qp: Any = None
         self._dims: tuple[int, int, int] = (0, 0, 0)
         self._solved_once = False
-        self._h_id: int | None = None
+        self._h: np.ndarray | None = None  # the Hessian in the workspace (kept alive)
 
     def _create(self, nv: int, ne: int, capacity: int) -> Any:
         import proxsuite
@@ -122,13 +122,13 @@ class _ProxsuiteRestricted:
             self._dims = (nv, ne, capacity)
             self._solved_once = False
             self._qp.init(qp.h, qp.g, qp.a_eq, qp.b_eq, c, lower, upper)
-            self._h_id = id(qp.h)
         else:
-            h = None if self._h_id == id(qp.h) else qp.h
+            h = None if self._h is qp.h else qp.h
             self._qp.update(H=h, g=qp.g, A=qp.a_eq, b=qp.b_eq, C=c, l=lower, u=upper)
-            self._h_id = id(qp.h)
+        self._h = qp.h
         solver = self._qp
-        if self._solved_once:
+        was_warm = self._solved_once
+        if was_warm:
             solver.settings.initial_guess = (
                 proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             )
@@ -140,8 +140,12 @@ class _ProxsuiteRestricted:
         if status == out.PROXQP_SOLVED:
             return SolveStatus.SOLVED, np.array(solver.results.x), iters
         if status in (out.PROXQP_PRIMAL_INFEASIBLE, out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE):
-            # The next instance starts cold: a warm start from an infeasible iterate is poor.
+            # Warm-started after an in-place update, ProxQP can declare a feasible QP
+            # infeasible; only a cold solve of the same data may say so.
             self._qp = None
+            if was_warm:
+                status2, x, iters2 = self.solve(qp, rows, None)
+                return status2, x, iters + iters2
             return SolveStatus.INFEASIBLE, None, iters
         self._qp = None
         return SolveStatus.MAX_ITER, None, iters
@@ -177,6 +181,8 @@ class _DaqpRestricted:
         upper[ne : ne + k] = qp.c_upper[rows]
         sense = np.zeros(ne + capacity, dtype=np.int32)
         sense[:ne] = 5
+        if qp.soft.size:
+            sense[ne : ne + k][qp.soft[rows]] = 8  # DAQP soft constraint
         return a, upper, lower, sense
 
     def solve(
@@ -186,7 +192,7 @@ class _DaqpRestricted:
 
         nv, ne = qp.nv, qp.a_eq.shape[0]
         capacity = self._dims[2]
-        held = (qp.h, qp.a_eq, qp.b_eq, qp.c, qp.c_upper)
+        held = (qp.h, qp.a_eq, qp.b_eq, qp.c, qp.c_upper, qp.soft)
         same_data = len(self._held) == len(held) and all(
             x is y for x, y in zip(self._held, held, strict=True)
         )
@@ -202,9 +208,9 @@ class _DaqpRestricted:
         elif same_rows:
             self._model.update(f=np.array(qp.g))
         else:
-            a, upper, lower, _ = self._pack(qp, rows, capacity)
+            a, upper, lower, sense = self._pack(qp, rows, capacity)
             h = None if self._held and self._held[0] is qp.h else np.array(qp.h)
-            self._model.update(H=h, f=np.array(qp.g), A=a, bupper=upper, blower=lower)
+            self._model.update(H=h, f=np.array(qp.g), A=a, bupper=upper, blower=lower, sense=sense)
         self._held = held
         self._rows = rows.copy()
         x, _, flag, info = self._model.solve()
@@ -225,7 +231,10 @@ class QpWorkspace:
         tolerance: Feasibility tolerance of rows and solver (absolute).
         max_rounds: Constraint-generation rounds before giving up (``MAX_ITER``).
         keep_slack: Rows whose slack at the previous solution is below this stay in
-            the working set of the next solve.
+            the working set of the next instance with other rows.
+        add_margin: When rows are added, those with slack below this come along.
+
+    Soft rows (``QpMatrices.soft``) are penalised by DAQP; proxsuite treats them as hard.
     """
 
     def __init__(
@@ -234,7 +243,8 @@ class QpWorkspace:
         *,
         tolerance: float = 1e-7,
         max_rounds: int = 50,
-        keep_slack: float = 1e-3,
+        keep_slack: float = 0.05,
+        add_margin: float = 0.02,
     ) -> None:
         if backend == "proxsuite":
             self._solver: _Restricted = _ProxsuiteRestricted(tolerance)
@@ -246,10 +256,13 @@ class QpWorkspace:
         self._tol = tolerance
         self._max_rounds = max_rounds
         self._keep_slack = keep_slack
+        self._add_margin = add_margin
         self._shape: tuple[int, int, int] | None = None
         self._previous: np.ndarray | None = None
         self._working: np.ndarray | None = None
         self._rows_of: object | None = None
+        self._checked: object | None = None
+        self._checked_eq: object | None = None
 
     def solve_relaxed(self, qp: QpMatrices, soft: np.ndarray) -> QpSolution:
         """Solve ``qp`` with the rows in ``soft`` allowed to be violated, minimally.
@@ -293,8 +306,17 @@ class QpWorkspace:
         """Solve ``qp`` exactly, warm-started from the previous instance of the same shape."""
         start = time.perf_counter()
         shape = (qp.nv, qp.a_eq.shape[0], qp.c.shape[0])
-        if not (np.all(np.isfinite(qp.g)) and np.all(np.isfinite(qp.c_upper))):
-            raise ModelError("QP data contains NaN or inf")
+        if self._checked is not qp.c or self._checked_eq is not qp.b_eq:
+            # Rows are checked once per instance of the rows (they are shared by ADMM
+            # iterations); g changes every solve and is checked every time.
+            for name, arr in (("H", qp.h), ("A_eq", qp.a_eq), ("b_eq", qp.b_eq), ("C", qp.c)):
+                if not np.all(np.isfinite(arr)):
+                    raise ModelError(f"QP data {name} contains NaN or inf")
+            if not np.all(np.isfinite(qp.c_upper)):
+                raise ModelError("QP data c_upper contains NaN or inf")
+            self._checked, self._checked_eq = qp.c, qp.b_eq
+        if not np.all(np.isfinite(qp.g)):
+            raise ModelError("QP data g contains NaN or inf")
         if self._shape != shape:
             self._previous = None
             self._shape = shape
@@ -320,12 +342,16 @@ class QpWorkspace:
             if u is None:
                 break
             slack = qp.c @ u - qp.c_upper if qp.c.shape[0] else np.zeros(0)
-            violated = slack > self._tol
-            violation = float(slack.max()) if slack.size else 0.0
-            if not violated.any():
+            outside = (slack > self._tol) & ~working
+            hard = slack[~qp.soft] if qp.soft.size else slack
+            violation = float(hard.max()) if hard.size else 0.0
+            if not outside.any():
+                # Rows of the working set are the solver's business (soft ones may be
+                # violated at their penalty); nothing outside it is violated: optimal.
                 status = SolveStatus.SOLVED
                 break
-            working |= violated
+            # Add the violated rows and those about to be, to save rounds.
+            working |= outside | (slack > -self._add_margin)
             prev = u
             status = SolveStatus.MAX_ITER
         if status is not SolveStatus.SOLVED:
