@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.control.params import SEPARATION_MODES, AdmmParams, FlockParams
 from groundstation.control.types import FlockState, Obstacle, Reference
 from groundstation.errors import ConfigError
 
@@ -355,6 +355,11 @@ _ADMM_RULES: dict[str, _Rule] = {
     "max_iterations": (lambda v: v >= 1, "must be >= 1"),
     "epsilon": (lambda v: v > 0.0, "must be > 0"),
     "tightening": (lambda v: v in TIGHTENINGS, f"must be one of {', '.join(TIGHTENINGS)}"),
+    "margin_m": (lambda v: v >= 0.0, "must be >= 0"),
+    "separation": (
+        lambda v: v in SEPARATION_MODES,
+        f"must be one of {', '.join(SEPARATION_MODES)}",
+    ),
 }
 
 

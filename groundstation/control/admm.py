@@ -30,7 +30,6 @@ from groundstation.control.problem import (
     ProblemData,
     ProblemStructure,
     QpMatrices,
-    RowKind,
     build_qp,
     consensus_linear_term,
     equality_rows,
@@ -182,12 +181,13 @@ class LocalController:
         self._terminal = terminal
         self._model = DoubleIntegrator(flock.dim, flock.sample_time_s)
         self._input_bounds = tuple(float(b) for b in input_bounds_mps2)
-        r_sep = [flock.r_sep_m] * flock.horizon
-        r_sep[0] = flock.r_sep_m - alpha_m  # (14): relaxed at the first predicted step
+        r_plan = flock.r_sep_m + admm.margin_m
+        r_sep = [r_plan] * flock.horizon
+        r_sep[0] = r_plan - alpha_m  # (14): relaxed at the first predicted step
         self._r_sep = tuple(r_sep)
         self._backend: Backend = backend
-        self._structures: dict[int, ProblemStructure] = {}
-        self._workspaces: dict[int, QpWorkspace] = {}
+        self._structures: dict[tuple[int, bool], ProblemStructure] = {}
+        self._workspaces: dict[tuple[int, bool], QpWorkspace] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -200,9 +200,17 @@ class LocalController:
         self._members: tuple[int, ...] = (self.vehicle,)
 
     # -- structure ---------------------------------------------------------------------
-    def structure(self, members: int) -> ProblemStructure:
-        """The (cached) structure of P_i with ``members`` vehicles (i first)."""
-        st = self._structures.get(members)
+    def structure(self, members: int, *, relaxed: bool = False) -> ProblemStructure:
+        """The (cached) structure of P_i with ``members`` vehicles (i first).
+
+        Args:
+            members: d = |N_i| + 1.
+            relaxed: The fallback form whose separation and obstacle rows are relaxed
+                to the warm plan at every step (so the warm plan is feasible); the normal
+                form relaxes them only at the terminal step.
+        """
+        key = (members, relaxed)
+        st = self._structures.get(key)
         if st is None:
             st = ProblemStructure(
                 model=self._model,
@@ -215,12 +223,13 @@ class LocalController:
                 input_bounds_mps2=self._input_bounds,
                 r_sep_m=self._r_sep,
                 polygon_sides=self._flock.polygon_sides,
-                split_separation=self._admm.split_separation,
-                relax_to_plan=True,
+                split_separation=self._admm.separation == "split",
+                own_half=self._admm.separation == "coupled+own",
+                relax_from_step=1 if relaxed else self._flock.horizon,
                 soft_targets=True,
             )
-            self._structures[members] = st
-            self._workspaces[members] = QpWorkspace(self._backend)
+            self._structures[key] = st
+            self._workspaces[key] = QpWorkspace(self._backend)
         return st
 
     # -- phase 0 -------------------------------------------------------------------------
@@ -233,8 +242,8 @@ class LocalController:
         input polygon and the next speed inside the speed polygon, then the terminal
         input κ (7f), rolled out from the measured state; braking within ū when there
         is no plan yet. So the warm plan satisfies (7d), (7e) and (7f) of this step's
-        problem, and with ``relax_to_plan`` its separation rows too: P_i has a feasible
-        point (docs/paper-notes.md).
+        problem, and the separation rows of its relaxed form too: that form always has
+        a feasible point (docs/paper-notes.md).
         """
         h, m = self._flock.horizon, self._flock.dim
         off = self.structure(1).polytope.offset
@@ -297,7 +306,11 @@ class LocalController:
         a_eq, b_eq = equality_rows(st, self._data)
         c, c_upper, kinds, soft = inequality_rows(st, self._data)
         self._fixed = (a_eq, b_eq, c, c_upper, kinds, soft)
+        self._fixed_relaxed: tuple[np.ndarray, ...] | None = None
         self._g_base = linear_term_base(st, self._data)
+        # Inputs of the announced plans (p(t+1) = p(t) + T_s u(t)): the working-set hint.
+        vel = np.concatenate([x0[:, None, m:], z[:, :, m:]], axis=1)
+        self._hint = (np.diff(vel, axis=1) / self._flock.sample_time_s).reshape(-1)
         self._plans = z.copy()  # X_i: last solved plans of every member
         self._z = z.copy()
         self._lam = np.zeros_like(z)  # Algorithm 1, line 4
@@ -314,10 +327,16 @@ class LocalController:
         self._solves = 0
         self._iteration = 0
 
-    def current_qp(self) -> QpMatrices:
+    def current_qp(self, *, relaxed: bool = False) -> QpMatrices:
         """The QP of the next solve (only g differs from the previous one)."""
-        st = self.structure(len(self._members))
-        a_eq, b_eq, c, c_upper, kinds, soft = self._fixed
+        st = self.structure(len(self._members), relaxed=relaxed)
+        if relaxed:
+            if self._fixed_relaxed is None:
+                c, c_upper, kinds, soft = inequality_rows(st, self._data)
+                self._fixed_relaxed = (*self._fixed[:2], c, c_upper, kinds, soft)
+            a_eq, b_eq, c, c_upper, kinds, soft = self._fixed_relaxed
+        else:
+            a_eq, b_eq, c, c_upper, kinds, soft = self._fixed
         g = consensus_linear_term(st, self._g_base, self._z, self._lam)
         return QpMatrices(st.hessian, g, a_eq, b_eq, c, c_upper, kinds, soft)
 
@@ -339,7 +358,7 @@ class LocalController:
         self._iteration += 1
         d = len(self._members)
         st = self.structure(d)
-        sol = self._workspaces[d].solve(self.current_qp())
+        sol = self._workspaces[(d, False)].solve(self.current_qp(), hint=self._hint)
         self._solver_ms += sol.solve_ms
         self._solves += 1
         if sol.solved and sol.u is not None:
@@ -347,12 +366,12 @@ class LocalController:
             self._plans = predict_states(st, self._data.x0, sol.u)
             self._solved_inputs = sol.u.reshape(d, st.horizon, self._flock.dim)[0].copy()
         else:
-            # Infeasible (reported and counted): the fallback plan violates the
-            # separation, obstacle and speed rows as little as it can within ū.
+            # Infeasible (reported and counted). Fallback: the same problem with its
+            # separation and obstacle rows relaxed to what the warm plan achieves at every
+            # step (soft rows ask for the full distances), which the warm plan satisfies.
             self._infeasible += 1
-            qp = self.current_qp()
-            soft = np.isin(qp.row_kind, (RowKind.SEPARATION, RowKind.OBSTACLE, RowKind.VELOCITY))
-            relaxed = self._workspaces[d].solve_relaxed(qp, soft)
+            relaxed_qp = self.current_qp(relaxed=True)
+            relaxed = self._workspaces[(d, True)].solve(relaxed_qp, hint=self._hint)
             self._solver_ms += relaxed.solve_ms
             if relaxed.u is not None:
                 self._plans = predict_states(st, self._data.x0, relaxed.u)

@@ -68,7 +68,7 @@ class CentralizedController:
             input_bounds_mps2=tuple(float(b) for b in bounds),
             r_sep_m=(flock.r_sep_m,) * flock.horizon,
             polygon_sides=flock.polygon_sides,
-            relax_to_plan=True,
+            relax_from_step=flock.horizon,
             soft_targets=True,
         )
         self._workspace = QpWorkspace(backend)

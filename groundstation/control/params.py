@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 Tightening = Literal["none", "lemma1"]
+SeparationMode = Literal["coupled", "split", "coupled+own"]
+SEPARATION_MODES: tuple[SeparationMode, ...] = ("coupled", "split", "coupled+own")
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,10 +60,14 @@ class AdmmParams:
             runs the untightened controller. The relaxation α of (14) applies in both.
         warm_start_multipliers: Start each step from the shifted multipliers λ of the
             previous step instead of λ = 0 (Algorithm 1, line 4); see docs/paper-notes.md.
-        split_separation: Give each vehicle its own half of every linearised separation
-            constraint (split at the midpoint of the two plans) instead of the coupled
-            half-space, so that the executed inputs keep vehicles apart even when ADMM
-            stops before consensus; see docs/paper-notes.md.
+        separation: How P_i writes the linearised separation (6) of i and a neighbour
+            j: ``"coupled"`` the paper's ηᵀ(q_i - q_j) >= r_n on i and its copy of j;
+            ``"split"`` the half-space split at the plans' midpoint, i and the copy of j
+            each on its half; ``"coupled+own"`` the coupled row plus i's own half. The
+            halves keep executed steps apart when ADMM stops before consensus
+            (docs/paper-notes.md).
+        margin_m: Planning buffer: the local problems ask for r_n + margin between
+            flock mates (the checks still use r_n - α).
     """
 
     rho: float = 10.0
@@ -69,4 +75,5 @@ class AdmmParams:
     epsilon: float = 0.1
     tightening: Tightening = "none"
     warm_start_multipliers: bool = True
-    split_separation: bool = True
+    separation: SeparationMode = "coupled"
+    margin_m: float = 0.0

@@ -24,6 +24,8 @@ from groundstation.control.geometry import InscribedPolytope, inscribed_polytope
 from groundstation.control.model import DoubleIntegrator, TerminalDesign
 from groundstation.control.types import FloatArray, frozen_array
 
+_PLAN_TOLERANCE_M = 1e-6  # a plan within this of a bound meets it (solver tolerance)
+
 
 class RowKind(IntEnum):
     """What an inequality row of :class:`QpMatrices` encodes."""
@@ -83,9 +85,13 @@ class ProblemStructure:
             linearisation plans into one half-space per vehicle, r/2 on either side
             (implies (6); keeps executed steps apart without consensus, see
             docs/paper-notes.md). False: the coupled half-space ηᵀ(q_a - q_b) >= r.
-        relax_to_plan: Bound the separation and obstacle rows hard by what the
-            linearisation plan achieves where that is less than required, and ask for the
-            full distance with a soft row (docs/paper-notes.md): the plan stays feasible.
+        own_half: With the coupled half-space, also keep the first member of each pair
+            (the controller's own vehicle) on its half of the split.
+        relax_from_step: At predicted steps t >= this, bound the separation and
+            obstacle rows hard only by what the linearisation plan achieves where that is
+            less than required, and ask for the full distance with a soft row
+            (docs/paper-notes.md). 1 makes the warm plan a feasible point; H relaxes only
+            the terminal step, where κ pulls every plan to the common reference.
     """
 
     model: DoubleIntegrator
@@ -99,7 +105,8 @@ class ProblemStructure:
     r_sep_m: tuple[float, ...]
     polygon_sides: int
     split_separation: bool = False
-    relax_to_plan: bool = False
+    own_half: bool = False
+    relax_from_step: int = 1_000_000
     soft_targets: bool = False
 
     @property
@@ -321,15 +328,21 @@ def inequality_rows(
     plan = data.plan_position_m
     r_sep = np.asarray(structure.r_sep_m)
 
+    relaxed_steps = np.arange(1, h + 1) >= structure.relax_from_step
+
     def emit(
         block: np.ndarray, const: np.ndarray, r: np.ndarray, achieved: np.ndarray, kind: RowKind
     ) -> None:
         """Rows ``block U + const >= r``, stored as ``-block U <= const - r``.
 
-        With ``relax_to_plan`` the hard bound is min(r, what the linearisation plan
-        achieves), so that plan stays feasible, and a soft row asks for the full r.
+        At relaxed steps the hard bound is min(r, what the linearisation plan achieves),
+        so that plan stays feasible there, and a soft row asks for the full r.
         """
-        r_hard = np.minimum(r, achieved) if structure.relax_to_plan else r
+        # Where the plan falls short of r (by more than solver tolerance), ask for 1 mm
+        # less than it achieves: strictly feasible, no degenerate vertex. Where it meets
+        # r, keep r: a relaxation there would let separations creep down.
+        short_of = (achieved < r - _PLAN_TOLERANCE_M) & relaxed_steps
+        r_hard = np.where(short_of, achieved - 1e-3, r)
         blocks.append(-block)
         uppers.append(const - r_hard)
         kinds.append(np.full(block.shape[0], kind, dtype=np.int8))
@@ -367,6 +380,19 @@ def inequality_rows(
                 RowKind.SEPARATION,
             )
             continue
+        if structure.own_half:
+            # The own vehicle's half of the split (below) on top of the coupled row:
+            # executed plans stay apart, copies keep the coupled row's freedom.
+            mid = np.einsum("tm,tm->t", eta, 0.5 * (plan[a] + plan[b]))
+            own = np.zeros((h, structure.nv))
+            own[:, a * nu : (a + 1) * nu] = coeff
+            emit(
+                own,
+                np.einsum("tm,tm->t", eta, free_q[a]) - mid,
+                0.5 * r_sep,
+                0.5 * achieved,
+                RowKind.SEPARATION,
+            )
         # (6): ηᵀ(q_a - q_b) >= r
         pair = np.zeros((h, structure.nv))
         pair[:, a * nu : (a + 1) * nu] = coeff

@@ -28,6 +28,7 @@ from groundstation.errors import ModelError
 
 Backend = Literal["proxsuite", "daqp"]
 _INF = 1e20
+SOFT_PENALTY = 1e5  # μ of the exact penalty of soft rows, per m of violation
 
 
 class SolveStatus(StrEnum):
@@ -161,8 +162,9 @@ class _DaqpRestricted:
     in-place ``update`` of A and its bounds.
     """
 
-    def __init__(self, eps_abs: float) -> None:
+    def __init__(self, eps_abs: float, rho_soft: float = 1e-6) -> None:
         self._eps_abs = eps_abs
+        self._rho_soft = rho_soft
         self._model: Any = None
         self._dims: tuple[int, int, int] = (0, 0, 0)
         self._held: tuple[object, ...] = ()  # arrays of the current setup (kept alive)
@@ -181,8 +183,6 @@ class _DaqpRestricted:
         upper[ne : ne + k] = qp.c_upper[rows]
         sense = np.zeros(ne + capacity, dtype=np.int32)
         sense[:ne] = 5
-        if qp.soft.size:
-            sense[ne : ne + k][qp.soft[rows]] = 8  # DAQP soft constraint
         return a, upper, lower, sense
 
     def solve(
@@ -197,11 +197,14 @@ class _DaqpRestricted:
             x is y for x, y in zip(self._held, held, strict=True)
         )
         same_rows = same_data and np.array_equal(rows, self._rows)
-        if self._model is None or self._dims[:2] != (nv, ne) or rows.size > capacity:
+        fresh = self._model is None or self._dims[:2] != (nv, ne) or rows.size > capacity
+        if fresh:
             capacity = max(32, int(np.ceil(max(rows.size, 1) * 1.5 / 16.0)) * 16)
             a, upper, lower, sense = self._pack(qp, rows, capacity)
             model = daqp.Model()
-            model.settings = {"primal_tol": self._eps_abs}
+            # rho_soft: soft rows cost their violation squared / rho_soft (1e6 per m²
+            # here), so a soft row gives way only where the hard problem has no room.
+            model.settings = {"primal_tol": self._eps_abs, "rho_soft": self._rho_soft}
             model.setup(np.array(qp.h), np.array(qp.g), a, upper, lower, sense)
             self._model = model
             self._dims = (nv, ne, capacity)
@@ -218,6 +221,11 @@ class _DaqpRestricted:
         if flag in (1, 2):  # 2: soft optimal
             return SolveStatus.SOLVED, np.array(x, dtype=float), iters
         self._model = None  # start the next instance from a fresh setup
+        if not fresh:
+            # An in-place update keeps the previous active set, from which DAQP can
+            # end on a false infeasibility certificate: only a fresh setup may say so.
+            status, x2, iters2 = self.solve(qp, rows, warm)
+            return status, x2, iters + iters2
         if flag == -1:
             return SolveStatus.INFEASIBLE, None, iters
         return SolveStatus.MAX_ITER, None, iters
@@ -263,38 +271,10 @@ class QpWorkspace:
         self._rows_of: object | None = None
         self._checked: object | None = None
         self._checked_eq: object | None = None
-
-    def solve_relaxed(self, qp: QpMatrices, soft: np.ndarray) -> QpSolution:
-        """Solve ``qp`` with the rows in ``soft`` allowed to be violated, minimally.
-
-        DAQP's soft constraints (sense 8) penalise the violation; the hard rows (input
-        bounds, terminal equalities) still hold. This is the fallback for an
-        infeasible instance: a plan that violates the soft rows as little as it can.
-        Does not touch the warm start of :meth:`solve`.
-        """
-        import daqp
-
-        start = time.perf_counter()
-        ne = qp.a_eq.shape[0]
-        a = np.vstack([qp.a_eq, qp.c])
-        upper = np.concatenate([qp.b_eq, qp.c_upper])
-        lower = np.concatenate([qp.b_eq, np.full(qp.c.shape[0], -_INF)])
-        sense = np.zeros(a.shape[0], dtype=np.int32)
-        sense[:ne] = 5
-        sense[ne:][np.asarray(soft, dtype=bool)] = 8
-        x, _, flag, info = daqp.solve(np.array(qp.h), np.array(qp.g), a, upper, lower, sense)
-        ok = flag in (1, 2)
-        u = np.array(x, dtype=float) if ok else None
-        slack = qp.c @ u - qp.c_upper if (u is not None and qp.c.shape[0]) else np.zeros(1)
-        return QpSolution(
-            status=SolveStatus.SOLVED if ok else SolveStatus.INFEASIBLE,
-            u=u,
-            iterations=int(info.get("iterations", 0)) if isinstance(info, dict) else 0,
-            rounds=1,
-            working_rows=qp.c.shape[0],
-            solve_ms=1e3 * (time.perf_counter() - start),
-            max_violation=float(slack.max()) if u is not None else float("inf"),
-        )
+        self._aug_of: object | None = None
+        self._aug_h: object | None = None
+        self._aug_soft = np.zeros(0, dtype=np.int64)
+        self._aug_rows: tuple[np.ndarray, ...] = ()
 
     def reset(self) -> None:
         """Forget the warm start and working set."""
@@ -302,8 +282,66 @@ class QpWorkspace:
         self._previous = None
         self._working = None
 
-    def solve(self, qp: QpMatrices) -> QpSolution:
-        """Solve ``qp`` exactly, warm-started from the previous instance of the same shape."""
+    def solve(self, qp: QpMatrices, *, hint: np.ndarray | None = None) -> QpSolution:
+        """Solve ``qp`` exactly, warm-started from the previous instance of the same shape.
+
+        Soft rows (``qp.soft``) get a slack variable s >= 0 with the exact penalty
+        μ s + s²/2 (μ = :data:`SOFT_PENALTY`): a soft row is violated only where no
+        solution satisfies it. The returned ``u`` is without the slacks.
+
+        Args:
+            qp: The instance.
+            hint: (nv,) a guess of the solution (e.g. the shifted previous plan) used to
+                pick the first working set when the rows are new; otherwise the previous
+                solution is used.
+        """
+        if qp.soft.size and qp.soft.any():
+            aug, aug_hint = self._with_slacks(qp, hint)
+            sol = self._solve(aug, aug_hint)
+            u = None if sol.u is None else sol.u[: qp.nv]
+            hard = ~qp.soft
+            if u is not None and hard.any():
+                violation = float(np.max(qp.c[hard] @ u - qp.c_upper[hard]))
+            else:
+                violation = sol.max_violation
+            return QpSolution(
+                sol.status, u, sol.iterations, sol.rounds, sol.working_rows, sol.solve_ms, violation
+            )
+        return self._solve(qp, hint)
+
+    def _with_slacks(
+        self, qp: QpMatrices, hint: np.ndarray | None
+    ) -> tuple[QpMatrices, np.ndarray | None]:
+        """``qp`` with one slack per soft row (cached while the rows are the same)."""
+        if self._aug_of is not qp.c or self._aug_h is not qp.h:
+            soft = np.flatnonzero(qp.soft)
+            ns, nv, ni = soft.size, qp.nv, qp.c.shape[0]
+            h = np.zeros((nv + ns, nv + ns))
+            h[:nv, :nv] = qp.h
+            h[nv:, nv:] = np.eye(ns)
+            c = np.zeros((ni + ns, nv + ns))
+            c[:ni, :nv] = qp.c
+            c[soft, nv + np.arange(ns)] = -1.0  # row - s <= upper
+            c[ni:, nv:] = -np.eye(ns)  # s >= 0
+            self._aug_rows = (
+                h,
+                np.hstack([qp.a_eq, np.zeros((qp.a_eq.shape[0], ns))]),
+                c,
+                np.concatenate([qp.c_upper, np.zeros(ns)]),
+                np.concatenate([qp.row_kind, np.full(ns, -1, dtype=np.int8)]),
+            )
+            self._aug_of, self._aug_h, self._aug_soft = qp.c, qp.h, soft
+        h, a_eq, c, c_upper, kinds = self._aug_rows
+        soft = self._aug_soft
+        g = np.concatenate([qp.g, np.full(soft.size, SOFT_PENALTY)])
+        aug = QpMatrices(h, g, a_eq, qp.b_eq, c, c_upper, kinds)
+        aug_hint = None
+        if hint is not None:
+            slack = np.maximum(qp.c[soft] @ hint - qp.c_upper[soft], 0.0)
+            aug_hint = np.concatenate([hint, slack])
+        return aug, aug_hint
+
+    def _solve(self, qp: QpMatrices, hint: np.ndarray | None) -> QpSolution:
         start = time.perf_counter()
         shape = (qp.nv, qp.a_eq.shape[0], qp.c.shape[0])
         if self._checked is not qp.c or self._checked_eq is not qp.b_eq:
@@ -325,8 +363,9 @@ class QpWorkspace:
             # Same rows as the previous solve (another ADMM iteration): keep the set, so
             # only the linear term of the solver's workspace changes.
             working = self._working.copy()
-        elif prev is not None and qp.c.shape[0]:
-            working = qp.c @ prev - qp.c_upper > -self._keep_slack
+        elif (hint is not None or prev is not None) and qp.c.shape[0]:
+            guess = hint if hint is not None else prev
+            working = qp.c @ guess - qp.c_upper > -self._keep_slack
         else:
             working = np.zeros(qp.c.shape[0], dtype=bool)
         self._rows_of = qp.c

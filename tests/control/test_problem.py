@@ -426,5 +426,6 @@ def test_local_controller_structure_is_problem_2() -> None:
     assert st.rho == 3.0
     assert st.r_sep_m[0] == pytest.approx(5.0 - alpha)  # (14)
     assert st.r_sep_m[1:] == (5.0,) * 7
-    assert st.split_separation == admm.split_separation
+    assert st.split_separation == (admm.separation == "split")
+    assert st.own_half == (admm.separation == "coupled+own")
     assert ctrl.structure(3) is st  # cached per neighbourhood size

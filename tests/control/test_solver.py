@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import itertools
 
@@ -375,25 +376,28 @@ def _soft_rows(qp: QpMatrices) -> np.ndarray:
     return np.isin(qp.row_kind, (RowKind.SEPARATION, RowKind.OBSTACLE, RowKind.VELOCITY))
 
 
-def test_relaxed_solve_of_a_feasible_qp_is_its_solution() -> None:
+def test_soft_rows_of_a_feasible_qp_hold_exactly() -> None:
     st = _structure(2, 2)
     for seed in range(3):
         qp = build_qp(st, _data(st, seed))
-        relaxed = QpWorkspace().solve_relaxed(qp, _soft_rows(qp))
-        assert relaxed.solved and relaxed.u is not None
-        # Soft rows are penalised, not hard: equal to the exact minimiser up to the penalty.
-        np.testing.assert_allclose(relaxed.u, _reference_solution(qp), rtol=0, atol=1e-4)
+        soft = dataclasses.replace(qp, soft=_soft_rows(qp))
+        sol = QpWorkspace().solve(soft)
+        assert sol.solved and sol.u is not None
+        # Exact penalty: where the hard QP is feasible, its minimiser comes back.
+        np.testing.assert_allclose(sol.u, _reference_solution(qp), rtol=0, atol=1e-4)
+        assert np.max(qp.c @ sol.u - qp.c_upper) <= 1e-5
 
 
-def test_relaxed_solve_of_an_infeasible_qp_keeps_the_hard_rows() -> None:
+def test_soft_rows_of_an_infeasible_qp_give_way_and_the_hard_rows_hold() -> None:
     qp = _infeasible_qp(_structure(2, 2))
-    soft = _soft_rows(qp)
-    relaxed = QpWorkspace().solve_relaxed(qp, soft)
-    assert relaxed.solved and relaxed.u is not None
-    slack = qp.c @ relaxed.u - qp.c_upper
-    assert np.max(slack[~soft]) <= 1e-5  # input bounds hold
-    np.testing.assert_allclose(qp.a_eq @ relaxed.u, qp.b_eq, atol=1e-5)  # so does (7f)
-    assert relaxed.max_violation > 1.0  # the 100 m separation cannot be met
+    assert not QpWorkspace().solve(qp).solved
+    mask = _soft_rows(qp)
+    sol = QpWorkspace().solve(dataclasses.replace(qp, soft=mask))
+    assert sol.solved and sol.u is not None
+    slack = qp.c @ sol.u - qp.c_upper
+    assert np.max(slack[~mask]) <= 1e-5  # input bounds hold
+    np.testing.assert_allclose(qp.a_eq @ sol.u, qp.b_eq, atol=1e-5)  # so does (7f)
+    assert np.max(slack[mask]) > 1.0  # the 100 m separation cannot be met
 
 
 def test_unknown_backend_is_a_model_error() -> None:
