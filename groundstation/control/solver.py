@@ -363,8 +363,7 @@ class QpWorkspace:
             # Same rows as the previous solve (another ADMM iteration): keep the set, so
             # only the linear term of the solver's workspace changes.
             working = self._working.copy()
-        elif (hint is not None or prev is not None) and qp.c.shape[0]:
-            guess = hint if hint is not None else prev
+        elif (guess := hint if hint is not None else prev) is not None and qp.c.shape[0]:
             working = qp.c @ guess - qp.c_upper > -self._keep_slack
         else:
             working = np.zeros(qp.c.shape[0], dtype=bool)
