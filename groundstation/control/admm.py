@@ -186,8 +186,8 @@ class LocalController:
         r_sep[0] = r_plan - alpha_m  # (14): relaxed at the first predicted step
         self._r_sep = tuple(r_sep)
         self._backend: Backend = backend
-        self._structures: dict[tuple[int, bool], ProblemStructure] = {}
-        self._workspaces: dict[tuple[int, bool], QpWorkspace] = {}
+        self._structures: dict[int, ProblemStructure] = {}
+        self._workspaces: dict[int, QpWorkspace] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -200,17 +200,9 @@ class LocalController:
         self._members: tuple[int, ...] = (self.vehicle,)
 
     # -- structure ---------------------------------------------------------------------
-    def structure(self, members: int, *, relaxed: bool = False) -> ProblemStructure:
-        """The (cached) structure of P_i with ``members`` vehicles (i first).
-
-        Args:
-            members: d = |N_i| + 1.
-            relaxed: The fallback form whose separation and obstacle rows are relaxed
-                to the warm plan at every step (so the warm plan is feasible); the normal
-                form relaxes them only at the terminal step.
-        """
-        key = (members, relaxed)
-        st = self._structures.get(key)
+    def structure(self, members: int) -> ProblemStructure:
+        """The (cached) structure of P_i with ``members`` vehicles (i first)."""
+        st = self._structures.get(members)
         if st is None:
             st = ProblemStructure(
                 model=self._model,
@@ -225,11 +217,11 @@ class LocalController:
                 polygon_sides=self._flock.polygon_sides,
                 split_separation=self._admm.separation == "split",
                 own_half=self._admm.separation == "coupled+own",
-                relax_from_step=1 if relaxed else self._flock.horizon,
+                relax_from_step=1,  # the warm plan is a feasible point of P_i
                 soft_targets=True,
             )
-            self._structures[key] = st
-            self._workspaces[key] = QpWorkspace(self._backend)
+            self._structures[members] = st
+            self._workspaces[members] = QpWorkspace(self._backend)
         return st
 
     # -- phase 0 -------------------------------------------------------------------------
@@ -242,8 +234,8 @@ class LocalController:
         input polygon and the next speed inside the speed polygon, then the terminal
         input κ (7f), rolled out from the measured state; braking within ū when there
         is no plan yet. So the warm plan satisfies (7d), (7e) and (7f) of this step's
-        problem, and the separation rows of its relaxed form too: that form always has
-        a feasible point (docs/paper-notes.md).
+        problem, and its separation and obstacle rows are relaxed to what it achieves
+        where it falls short: P_i always has a feasible point (docs/paper-notes.md).
         """
         h, m = self._flock.horizon, self._flock.dim
         off = self.structure(1).polytope.offset
@@ -306,7 +298,6 @@ class LocalController:
         a_eq, b_eq = equality_rows(st, self._data)
         c, c_upper, kinds, soft = inequality_rows(st, self._data)
         self._fixed = (a_eq, b_eq, c, c_upper, kinds, soft)
-        self._fixed_relaxed: tuple[np.ndarray, ...] | None = None
         self._g_base = linear_term_base(st, self._data)
         # Inputs of the announced plans (p(t+1) = p(t) + T_s u(t)): the working-set hint.
         vel = np.concatenate([x0[:, None, m:], z[:, :, m:]], axis=1)
@@ -321,22 +312,15 @@ class LocalController:
                     self._lam[a, :-1] = prev[1:]
                     self._lam[a, -1] = prev[-1]
         self._solved_inputs: FloatArray | None = None
-        self._fallback_inputs: FloatArray | None = None
         self._infeasible = 0
         self._solver_ms = 0.0
         self._solves = 0
         self._iteration = 0
 
-    def current_qp(self, *, relaxed: bool = False) -> QpMatrices:
+    def current_qp(self) -> QpMatrices:
         """The QP of the next solve (only g differs from the previous one)."""
-        st = self.structure(len(self._members), relaxed=relaxed)
-        if relaxed:
-            if self._fixed_relaxed is None:
-                c, c_upper, kinds, soft = inequality_rows(st, self._data)
-                self._fixed_relaxed = (*self._fixed[:2], c, c_upper, kinds, soft)
-            a_eq, b_eq, c, c_upper, kinds, soft = self._fixed_relaxed
-        else:
-            a_eq, b_eq, c, c_upper, kinds, soft = self._fixed
+        st = self.structure(len(self._members))
+        a_eq, b_eq, c, c_upper, kinds, soft = self._fixed
         g = consensus_linear_term(st, self._g_base, self._z, self._lam)
         return QpMatrices(st.hessian, g, a_eq, b_eq, c, c_upper, kinds, soft)
 
@@ -358,24 +342,16 @@ class LocalController:
         self._iteration += 1
         d = len(self._members)
         st = self.structure(d)
-        sol = self._workspaces[(d, False)].solve(self.current_qp(), hint=self._hint)
+        sol = self._workspaces[d].solve(self.current_qp(), hint=self._hint)
         self._solver_ms += sol.solve_ms
         self._solves += 1
         if sol.solved and sol.u is not None:
-            self._fallback_inputs = None
             self._plans = predict_states(st, self._data.x0, sol.u)
             self._solved_inputs = sol.u.reshape(d, st.horizon, self._flock.dim)[0].copy()
         else:
-            # Infeasible (reported and counted). Fallback: the same problem with its
-            # separation and obstacle rows relaxed to what the warm plan achieves at every
-            # step (soft rows ask for the full distances), which the warm plan satisfies.
+            # Infeasible (reported and counted) although the warm plan satisfies every row
+            # (numerical trouble): the vehicle falls back on the warm plan's first input.
             self._infeasible += 1
-            relaxed_qp = self.current_qp(relaxed=True)
-            relaxed = self._workspaces[(d, True)].solve(relaxed_qp, hint=self._hint)
-            self._solver_ms += relaxed.solve_ms
-            if relaxed.u is not None:
-                self._plans = predict_states(st, self._data.x0, relaxed.u)
-                self._fallback_inputs = relaxed.u.reshape(d, st.horizon, self._flock.dim)[0].copy()
             self._solved_inputs = None
         return [
             PlanMessage(self.vehicle, j, self._k, self._iteration, frozen_array(self._plans[a]))
@@ -414,12 +390,9 @@ class LocalController:
         ubar = self._flock.max_accel_mps2
         self._previous_lam = {j: self._lam[a].copy() for a, j in enumerate(self._members)}
         fallback = self._solved_inputs is None
-        if self._solved_inputs is not None:
-            inputs = self._solved_inputs
-        elif self._fallback_inputs is not None:
-            inputs = self._fallback_inputs  # least-violating plan, within ū
-        else:
-            inputs = self._warm_inputs  # the shifted previous plan (33) or braking
+        # Fallback: the warm plan, i.e. the shifted previous plan (33) or braking.
+        inputs = self._warm_inputs if fallback else self._solved_inputs
+        assert inputs is not None
         self._own_inputs = inputs
         u = _saturate(inputs[0], ubar)
         return LocalResult(
