@@ -1,0 +1,105 @@
+"""The command line, driven as a user would (in-process through ``main``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from groundstation.cli import main
+from groundstation.log.mcap_log import read_flight_log
+
+
+def test_simulate_writes_a_summary_a_log_and_plots(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log = tmp_path / "run.mcap"
+    plots = tmp_path / "plots"
+    code = main(
+        ["simulate", "paper", "--controller", "centralized", "--steps", "6", "--log", str(log),
+         "--plots", str(plots)]
+    )  # fmt: skip
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "min separation" in out and "separation violations" in out
+    flight = read_flight_log(log)
+    assert flight.position_m.shape == (6, 10, 2)
+    assert flight.metadata["controller"] == "centralized"
+    assert sorted(p.name for p in plots.glob("*.png"))[:2] == [
+        "fig1_trajectories.png",
+        "fig2_separation.png",
+    ]
+
+
+def test_simulate_dmpc_warns_about_the_papers_contradictions(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["simulate", "paper", "--steps", "2"]) == 0
+    err = capsys.readouterr().err
+    assert "Lemma 1" in err and "η1" in err
+    assert "Assumption 2" in err
+
+
+def test_bad_scenario_is_refused_naming_file_and_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[scenario]\nname = "x"\nsteps = 5\n[flock]\nr_sep_m = 5.0\nr_comm_m = 4.0\n')
+    assert main(["simulate", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "flock.r_comm_m" in err
+
+
+def test_unknown_key_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "typo.toml"
+    bad.write_text('[scenario]\nname = "x"\nsteps = 5\n[admm]\nrhoo = 3.0\n')
+    assert main(["simulate", str(bad)]) == 2
+    assert "admm.rhoo" in capsys.readouterr().err
+
+
+def test_montecarlo_writes_summaries_and_figures(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "mc"
+    code = main(
+        ["montecarlo", "--runs", "2", "--steps", "5", "--controllers", "centralized",
+         "olfati-saber", "--out", str(out)]
+    )  # fmt: skip
+    assert code == 0
+    doc = json.loads((out / "montecarlo.json").read_text())
+    assert {r["label"] for r in doc["runs"]} == {"Centralized MPC", "Olfati-Saber"}
+    assert len(doc["runs"]) == 4
+    assert len(doc["t_s"]) == 5
+    rows = (out / "montecarlo.csv").read_text().splitlines()
+    assert len(rows) == 5  # header + 4 runs
+    for name in ("fig6_tracking_error.png", "fig7_deviation_energy.png", "fig8_edges.png"):
+        assert (out / name).stat().st_size > 0
+    assert "Monte Carlo" in capsys.readouterr().out
+
+
+def test_plot_turns_a_log_into_figures(tmp_path: Path) -> None:
+    log = tmp_path / "os.mcap"
+    assert main(["simulate", "experiment", "--controller", "olfati-saber", "--steps", "8",
+                 "--log", str(log)]) == 0  # fmt: skip
+    out = tmp_path / "figs"
+    assert main(["plot", str(log), "--out", str(out), "--experiment"]) == 0
+    names = {p.name for p in out.glob("*.png")}
+    assert "fig1_trajectories.png" in names
+    assert any(n.startswith("fig11") for n in names)
+
+
+def test_plot_refuses_a_file_that_is_no_flight_log(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file")
+    assert main(["plot", str(junk)]) == 2
+    assert "junk.mcap" in capsys.readouterr().err
+
+
+def test_scenarios_lists_the_builtins(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    for name in ("paper", "paper-3d", "experiment"):
+        assert name in out
