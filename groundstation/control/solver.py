@@ -238,7 +238,7 @@ class QpWorkspace:
         backend: ``"daqp"`` (default, measured faster here) or ``"proxsuite"``.
         tolerance: Feasibility tolerance of rows and solver (absolute).
         max_rounds: Constraint-generation rounds before giving up (``MAX_ITER``).
-        keep_slack: Rows whose slack at the previous solution is below this stay in
+        keep_slack: Rows within this of their bound at the hint or previous solution start in
             the working set of the next instance with other rows.
         add_margin: When rows are added, those with slack below this come along.
 
@@ -251,8 +251,8 @@ class QpWorkspace:
         *,
         tolerance: float = 1e-7,
         max_rounds: int = 50,
-        keep_slack: float = 0.05,
-        add_margin: float = 0.02,
+        keep_slack: float = 0.6,
+        add_margin: float = 0.3,
     ) -> None:
         if backend == "proxsuite":
             self._solver: _Restricted = _ProxsuiteRestricted(tolerance)
@@ -329,12 +329,13 @@ class QpWorkspace:
                 c,
                 np.concatenate([qp.c_upper, np.zeros(ns)]),
                 np.concatenate([qp.row_kind, np.full(ns, -1, dtype=np.int8)]),
+                np.zeros(0, dtype=bool),  # kept, so the backend sees the same rows object
             )
             self._aug_of, self._aug_h, self._aug_soft = qp.c, qp.h, soft
-        h, a_eq, c, c_upper, kinds = self._aug_rows
+        h, a_eq, c, c_upper, kinds, no_soft = self._aug_rows
         soft = self._aug_soft
         g = np.concatenate([qp.g, np.full(soft.size, SOFT_PENALTY)])
-        aug = QpMatrices(h, g, a_eq, qp.b_eq, c, c_upper, kinds)
+        aug = QpMatrices(h, g, a_eq, qp.b_eq, c, c_upper, kinds, no_soft)
         aug_hint = None
         if hint is not None:
             slack = np.maximum(qp.c[soft] @ hint - qp.c_upper[soft], 0.0)

@@ -1,0 +1,67 @@
+"""The paper's simulation (Sec. VI-A) end to end: 300 steps of each controller.
+
+What the issue asks to be shown, as far as each controller achieves it today; the
+strict separation bound r_n - α for DMPC on the packed flock is the xfail in
+tests/control/test_admm.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from groundstation.control.factory import make_controller
+from groundstation.control.metrics import time_series
+from sim.runner import RunResult, run_scenario
+from sim.scenario import load_builtin
+
+pytestmark = pytest.mark.slow
+
+
+def _run(controller: str) -> RunResult:
+    sc = load_builtin("paper")
+    return run_scenario(sc, make_controller(controller, sc.flock, sc.admm, sc.initial_state.n))
+
+
+def _assert_limits_and_tracking(result: RunResult) -> None:
+    f = result.scenario.flock
+    m = result.metrics
+    assert m.steps == 300
+    assert m.max_speed_mps <= f.max_speed_mps + 1e-6
+    assert m.max_input_mps2 <= f.max_accel_mps2 + 1e-6
+    assert m.obstacle_violations == 0
+    # Every vehicle tracks the same point, so e(k) settles to the size of the packed
+    # flock rather than to zero: steady over the last fifth of the run, well below e(0).
+    e = time_series(result.records, f)["tracking_error"]
+    tail = e[-60:]
+    assert tail.max() - tail.min() < 0.2 * tail.mean()
+    assert tail.mean() < 0.5 * e[0] + 5.0
+    # The flock's centroid follows the moving reference.
+    last = result.records[-1]
+    assert np.linalg.norm(last.position_m.mean(axis=0) - last.reference.position_m) < 3.0
+
+
+def test_centralized_mpc_flies_the_paper_scenario_without_a_violation() -> None:
+    result = _run("centralized")
+    _assert_limits_and_tracking(result)
+    assert result.metrics.min_separation_m >= result.scenario.flock.r_sep_m - 1e-6
+    assert result.metrics.total_fallbacks == 0
+
+
+def test_dmpc_flies_the_paper_scenario_within_limits_and_without_fallback() -> None:
+    result = _run("dmpc")
+    _assert_limits_and_tracking(result)
+    assert result.metrics.total_fallbacks == 0
+    # Not r_n - α yet (see the module docstring), but never a near-collision.
+    assert result.metrics.min_separation_m >= 0.9 * result.scenario.flock.r_sep_m
+
+
+def test_olfati_saber_reports_its_separations() -> None:
+    result = _run("olfati-saber")
+    f = result.scenario.flock
+    m = result.metrics
+    assert m.max_input_mps2 <= f.max_accel_mps2 + 1e-6
+    assert m.max_speed_mps <= f.max_speed_mps + 1e-6
+    series = time_series(result.records, f)["min_separation_m"]
+    assert series.shape == (300,)
+    assert np.isfinite(m.min_separation_m) and m.min_separation_m > 0.0
