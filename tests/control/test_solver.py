@@ -216,7 +216,8 @@ def test_updating_only_g_in_place_equals_fresh_workspaces(backend: Backend) -> N
         fresh = _solve(QpWorkspace(backend), qp)
         assert got.solved and fresh.solved
         assert got.u is not None and fresh.u is not None
-        np.testing.assert_allclose(got.u, fresh.u, rtol=0, atol=1e-6)
+        # Both are solver-accurate (ProxQP's eps_abs 1e-7 gives ~1e-6 in u).
+        np.testing.assert_allclose(got.u, fresh.u, rtol=0, atol=1e-5)
         np.testing.assert_allclose(got.u, _reference_solution(qp), rtol=0, atol=1e-5)
 
 
