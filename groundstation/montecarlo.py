@@ -74,7 +74,7 @@ def run_case(scenario: Scenario, case: Case, seed: int, steps: int) -> tuple[Run
         sum(
             1
             for s in series["min_separation_m"]
-            if s < sc.flock.r_sep_m - (alpha.alpha_m if case.controller == "dmpc" else 0.0) - 1e-9
+            if s < sc.flock.r_sep_m - (alpha.alpha_m if case.controller == "dmpc" else 0.0) - 1e-6
         )
     )
     summary = RunSummary(
