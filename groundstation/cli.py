@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -172,8 +173,8 @@ def summary_table(result: object, alpha_m: float) -> Table:
         ),
         ("solver per step, median [ms]", f"{met.median_solver_ms:.1f}", ""),
     ]
-    for row in rows:
-        table.add_row(*row)
+    for name, value, bound in rows:
+        table.add_row(escape(name), value, escape(bound))
     return table
 
 
@@ -213,7 +214,7 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
         "violations",
         "fallbacks",
     ):
-        table.add_column(col, justify="right")
+        table.add_column(escape(col), justify="right")
     by_case: dict[str, list[RunSummary]] = {}
     for s in summaries:
         by_case.setdefault(s.label, []).append(s)

@@ -22,7 +22,7 @@ def test_simulate_writes_a_summary_a_log_and_plots(
     )  # fmt: skip
     assert code == 0
     out = capsys.readouterr().out
-    assert "min separation" in out and "separation violations" in out
+    assert "min separation [m]" in out and "separation violations" in out
     flight = read_flight_log(log)
     assert flight.position_m.shape == (6, 10, 2)
     assert flight.metadata["controller"] == "centralized"
