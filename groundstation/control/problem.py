@@ -358,41 +358,19 @@ def inequality_rows(
         eta = _unit_rows(plan[a] - plan[b], fallback=free_q[a] - free_q[b])  # (H, m)
         coeff = np.einsum("tm,tmv->tv", eta, gamma_q)  # ηᵀ S_q Γ_t, (H, H·m)
         achieved = np.einsum("tm,tm->t", eta, plan[a] - plan[b])
-        if structure.split_separation:
-            # ηᵀ(q_a - c) >= r/2 and -ηᵀ(q_b - c) >= r/2, c the plans' midpoint.
+        if structure.split_separation or structure.own_half:
+            # Halves of the split at the plans' midpoint c: ηᵀ(q_a - c) >= r/2 for a (the
+            # controller's own vehicle) and, when split, -ηᵀ(q_b - c) >= r/2 for b.
             mid = np.einsum("tm,tm->t", eta, 0.5 * (plan[a] + plan[b]))
-            own = np.zeros((h, structure.nv))
-            own[:, a * nu : (a + 1) * nu] = coeff
-            emit(
-                own,
-                np.einsum("tm,tm->t", eta, free_q[a]) - mid,
-                0.5 * r_sep,
-                0.5 * achieved,
-                RowKind.SEPARATION,
-            )
-            other = np.zeros((h, structure.nv))
-            other[:, b * nu : (b + 1) * nu] = -coeff
-            emit(
-                other,
-                mid - np.einsum("tm,tm->t", eta, free_q[b]),
-                0.5 * r_sep,
-                0.5 * achieved,
-                RowKind.SEPARATION,
-            )
-            continue
-        if structure.own_half:
-            # The own vehicle's half of the split (below) on top of the coupled row:
-            # executed plans stay apart, copies keep the coupled row's freedom.
-            mid = np.einsum("tm,tm->t", eta, 0.5 * (plan[a] + plan[b]))
-            own = np.zeros((h, structure.nv))
-            own[:, a * nu : (a + 1) * nu] = coeff
-            emit(
-                own,
-                np.einsum("tm,tm->t", eta, free_q[a]) - mid,
-                0.5 * r_sep,
-                0.5 * achieved,
-                RowKind.SEPARATION,
-            )
+            halves = [(a, 1.0, np.einsum("tm,tm->t", eta, free_q[a]) - mid)]
+            if structure.split_separation:
+                halves.append((b, -1.0, mid - np.einsum("tm,tm->t", eta, free_q[b])))
+            for member, sign, const in halves:
+                half = np.zeros((h, structure.nv))
+                half[:, member * nu : (member + 1) * nu] = sign * coeff
+                emit(half, const, 0.5 * r_sep, 0.5 * achieved, RowKind.SEPARATION)
+            if structure.split_separation:
+                continue
         # (6): ηᵀ(q_a - q_b) >= r
         pair = np.zeros((h, structure.nv))
         pair[:, a * nu : (a + 1) * nu] = coeff
