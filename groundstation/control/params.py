@@ -70,7 +70,7 @@ class AdmmParams:
             flock mates (the checks still use r_n - α).
     """
 
-    rho: float = 10.0
+    rho: float = 1000.0
     max_iterations: int = 10
     epsilon: float = 0.1
     tightening: Tightening = "none"

@@ -58,7 +58,7 @@ def test_loose_case_is_what_it_claims() -> None:
 def test_converged_dmpc_matches_centralized_when_separation_is_inactive() -> None:
     # With the coupling rows inactive both problems separate into one tracking problem
     # per vehicle, and ADMM at consensus must return Problem 1's inputs.
-    admm = AdmmParams(max_iterations=200, epsilon=1e-6)
+    admm = AdmmParams(rho=10.0, max_iterations=200, epsilon=1e-6)
     dmpc = DmpcController(_LOOSE, admm, 4)
     central = CentralizedController(_LOOSE, 4)
     state, reference = _loose_state(), _REFERENCE
@@ -81,7 +81,7 @@ def test_converged_dmpc_matches_centralized_when_separation_is_inactive() -> Non
 def test_consensus_residual_decreases_with_iterations() -> None:
     residuals = []
     for cap in (1, 4, 16, 64):
-        ctrl = DmpcController(_LOOSE, AdmmParams(max_iterations=cap, epsilon=0.0), 4)
+        ctrl = DmpcController(_LOOSE, AdmmParams(rho=10.0, max_iterations=cap, epsilon=0.0), 4)
         out = ctrl.step(_loose_state(), _REFERENCE, ())
         assert out.stats.iterations == cap and not out.stats.converged
         assert out.stats.residual == pytest.approx(max(ctrl.last_residuals))
@@ -321,18 +321,6 @@ def _min_separation(position_m: np.ndarray) -> tuple[float, tuple[int, int]]:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=_SeparationLost,
-    reason=(
-        "open (issue 2): on the packed 'paper' flock every local problem stays feasible and "
-        "no vehicle falls back, but ADMM stops at 10 iterations without consensus "
-        "(residual ~1-2) and the warm plans of vehicles that become neighbours late are "
-        "already closer than r_n at the end of the horizon; the relaxed rows keep the "
-        "shortfall, which reaches t = 1 about 2 s later: 4.81 m < r_n - α = 4.90 m at "
-        "k = 25 (the centralized controller keeps >= 5.0 m)"
-    ),
-)
 def test_paper_scenario_keeps_inputs_bounded_and_vehicles_apart() -> None:
     scenario = load_builtin("paper")
     ctrl = DmpcController(scenario.flock, scenario.admm, scenario.initial_state.n)

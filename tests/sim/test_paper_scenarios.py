@@ -1,9 +1,4 @@
-"""The paper's simulation (Sec. VI-A) end to end: 300 steps of each controller.
-
-What the issue asks to be shown, as far as each controller achieves it today; the
-strict separation bound r_n - α for DMPC on the packed flock is the xfail in
-tests/control/test_admm.py.
-"""
+"""The paper's simulation (Sec. VI-A) end to end: 300 steps of each controller."""
 
 from __future__ import annotations
 
@@ -12,6 +7,7 @@ import pytest
 
 from groundstation.control.factory import make_controller
 from groundstation.control.metrics import time_series
+from groundstation.control.model import DoubleIntegrator, lemma1_bounds
 from sim.runner import RunResult, run_scenario
 from sim.scenario import load_builtin
 
@@ -52,8 +48,13 @@ def test_dmpc_flies_the_paper_scenario_within_limits_and_without_fallback() -> N
     result = _run("dmpc")
     _assert_limits_and_tracking(result)
     assert result.metrics.total_fallbacks == 0
-    # Not r_n - α yet (see the module docstring), but never a near-collision.
-    assert result.metrics.min_separation_m >= 0.9 * result.scenario.flock.r_sep_m
+    assert result.metrics.total_infeasible == 0
+    ctrl_alpha = lemma1_bounds(
+        DoubleIntegrator(result.scenario.flock.dim, result.scenario.flock.sample_time_s),
+        result.scenario.admm.epsilon,
+    ).alpha_m
+    # Zero collisions: every pairwise distance >= r_n - α at every sample.
+    assert result.metrics.min_separation_m >= result.scenario.flock.r_sep_m - ctrl_alpha
 
 
 def test_olfati_saber_reports_its_separations() -> None:
