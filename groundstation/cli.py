@@ -6,6 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.markup import escape
@@ -22,6 +23,10 @@ from groundstation.control.model import (
 )
 from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.errors import GroundStationError
+
+if TYPE_CHECKING:
+    from groundstation.control.types import StepRecord
+    from sim.runner import RunResult
 
 
 def _console(stderr: bool = False) -> Console:
@@ -108,9 +113,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         with _progress(err) as progress:
             task = progress.add_task(f"{sc.name} / {ctrl.name}", total=sc.steps)
 
-            def on_step(record: object) -> None:
+            def on_step(record: StepRecord) -> None:
                 if writer is not None:
-                    writer.write_step(record)  # type: ignore[arg-type]
+                    writer.write_step(record)
                 progress.advance(task)
 
             result = run_scenario(sc, ctrl, on_step=on_step)
@@ -140,12 +145,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def summary_table(result: object, alpha_m: float) -> Table:
+def summary_table(result: RunResult, alpha_m: float) -> Table:
     """The run summary printed by ``simulate``."""
     from groundstation.control.metrics import summarize
-    from sim.runner import RunResult
 
-    assert isinstance(result, RunResult)
     sc = result.scenario
     f = sc.flock
     met = summarize(result.records, f, alpha_m=alpha_m)
@@ -179,7 +182,7 @@ def summary_table(result: object, alpha_m: float) -> Table:
 
 
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
-    from groundstation.montecarlo import Case, RunSummary, monte_carlo, paper_cases, write_summary
+    from groundstation.montecarlo import RunSummary, monte_carlo, paper_cases, write_summary
     from groundstation.plots import plot_monte_carlo
     from sim.scenario import resolve_scenario
 
@@ -235,7 +238,6 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
     out.print(f"summary: {args.out / 'montecarlo.json'}, {args.out / 'montecarlo.csv'}")
     for p in paths:
         out.print(f"plot: {p}")
-    _ = Case
     return 0
 
 

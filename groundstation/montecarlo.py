@@ -70,13 +70,8 @@ def run_case(scenario: Scenario, case: Case, seed: int, steps: int) -> tuple[Run
     alpha = lemma1_bounds(DoubleIntegrator(sc.flock.dim, sc.flock.sample_time_s), sc.admm.epsilon)
     series = time_series(result.records, sc.flock)
     met = result.metrics
-    violations = int(
-        sum(
-            1
-            for s in series["min_separation_m"]
-            if s < sc.flock.r_sep_m - (alpha.alpha_m if case.controller == "dmpc" else 0.0) - 1e-6
-        )
-    )
+    floor = sc.flock.r_sep_m - (alpha.alpha_m if case.controller == "dmpc" else 0.0) - 1e-6
+    violations = int(np.count_nonzero(series["min_separation_m"] < floor))
     summary = RunSummary(
         label=case.label,
         controller=case.controller,

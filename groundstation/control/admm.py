@@ -30,7 +30,6 @@ from groundstation.control.problem import (
     ProblemData,
     ProblemStructure,
     QpMatrices,
-    build_qp,
     consensus_linear_term,
     equality_rows,
     inequality_rows,
@@ -218,7 +217,6 @@ class LocalController:
                 split_separation=self._admm.separation == "split",
                 own_half=self._admm.separation == "coupled+own",
                 relax_from_step=1,  # the warm plan is a feasible point of P_i
-                soft_targets=True,
             )
             self._structures[members] = st
             self._workspaces[members] = QpWorkspace(self._backend)
@@ -324,18 +322,6 @@ class LocalController:
         g = consensus_linear_term(st, self._g_base, self._z, self._lam)
         return QpMatrices(st.hessian, g, a_eq, b_eq, c, c_upper, kinds, soft)
 
-    def current_data(self) -> ProblemData:
-        """The instance data of the next solve (for tests and :func:`build_qp`)."""
-        return ProblemData(
-            x0=self._data.x0,
-            reference=self._data.reference,
-            z=self._z.copy(),
-            lam=self._lam.copy(),
-            plan_position_m=self._data.plan_position_m,
-            obstacle_position_m=self._data.obstacle_position_m,
-            obstacle_radius_m=self._data.obstacle_radius_m,
-        )
-
     # -- phase 2: (22) -------------------------------------------------------------------
     def solve(self) -> list[PlanMessage]:
         """Solve P_i and return x_ji for each neighbour j."""
@@ -436,5 +422,4 @@ __all__ = [
     "StateAnnouncement",
     "Transport",
     "brake_input",
-    "build_qp",
 ]

@@ -69,7 +69,6 @@ class CentralizedController:
             r_sep_m=(flock.r_sep_m,) * flock.horizon,
             polygon_sides=flock.polygon_sides,
             relax_from_step=flock.horizon,
-            soft_targets=True,
         )
         self._workspace = QpWorkspace(backend)
         self.reset()
@@ -122,12 +121,7 @@ class CentralizedController:
         else:
             u, fallback = self._fallback(x0)
             infeasible = 1
-        norms = np.linalg.norm(u, axis=1, keepdims=True)
-        u = np.where(
-            norms > self.flock.max_accel_mps2,
-            u * self.flock.max_accel_mps2 / np.maximum(norms, 1e-300),
-            u,
-        )
+        u = _saturate_rows(u, self.flock.max_accel_mps2)
         stats = ControlStats(
             iterations=1,
             residual=0.0,

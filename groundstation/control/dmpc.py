@@ -77,7 +77,6 @@ class DmpcController:
             for i in range(n_vehicles)
         ]
         self._k = 0
-        self.last_iterations = 0
         self.last_residuals: list[float] = []
 
     def _inboxes(self, transport: InProcessTransport) -> list[list[Message]]:
@@ -137,7 +136,6 @@ class DmpcController:
             residual = max(residuals)
             if residual <= self.admm.epsilon:  # (12) for every controller
                 break
-        self.last_iterations = iterations
         self.last_residuals = residuals
 
         results = [ctrl.finish_step() for ctrl in self.controllers]

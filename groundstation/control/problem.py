@@ -107,7 +107,6 @@ class ProblemStructure:
     split_separation: bool = False
     own_half: bool = False
     relax_from_step: int = 1_000_000
-    soft_targets: bool = False
 
     @property
     def members(self) -> int:
@@ -348,7 +347,7 @@ def inequality_rows(
         kinds.append(np.full(block.shape[0], kind, dtype=np.int8))
         softs.append(np.zeros(block.shape[0], dtype=bool))
         short = r_hard < r - 1e-12
-        if short.any() and structure.soft_targets:
+        if short.any():
             blocks.append(-block[short])
             uppers.append((const - r)[short])
             kinds.append(np.full(int(short.sum()), kind, dtype=np.int8))

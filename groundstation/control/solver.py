@@ -312,8 +312,13 @@ class QpWorkspace:
     def _with_slacks(
         self, qp: QpMatrices, hint: np.ndarray | None
     ) -> tuple[QpMatrices, np.ndarray | None]:
-        """``qp`` with one slack per soft row (cached while the rows are the same)."""
-        if self._aug_of is not qp.c or self._aug_h is not qp.h:
+        """``qp`` with one slack per soft row (cached while the rows are the same).
+
+        The hint only matters for new rows (see :meth:`_solve`), so it is extended with
+        its slacks only then, not in every ADMM iteration.
+        """
+        new_rows = self._aug_of is not qp.c or self._aug_h is not qp.h
+        if new_rows:
             soft = np.flatnonzero(qp.soft)
             ns, nv, ni = soft.size, qp.nv, qp.c.shape[0]
             h = np.zeros((nv + ns, nv + ns))
@@ -337,7 +342,7 @@ class QpWorkspace:
         g = np.concatenate([qp.g, np.full(soft.size, SOFT_PENALTY)])
         aug = QpMatrices(h, g, a_eq, qp.b_eq, c, c_upper, kinds, no_soft)
         aug_hint = None
-        if hint is not None:
+        if hint is not None and new_rows:
             slack = np.maximum(qp.c[soft] @ hint - qp.c_upper[soft], 0.0)
             aug_hint = np.concatenate([hint, slack])
         return aug, aug_hint
