@@ -23,9 +23,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
-import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -33,6 +31,10 @@ from typing import Any
 
 import numpy as np
 
+from groundstation.config import Rule as _Rule
+from groundstation.config import TomlParser as _Parser
+from groundstation.config import dataclass_values, parse_toml
+from groundstation.config import kind_of as _kind
 from groundstation.control.params import SEPARATION_MODES, AdmmParams, FlockParams
 from groundstation.control.types import FlockState, Obstacle, Reference
 from groundstation.errors import ConfigError
@@ -111,13 +113,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def _load_bytes(raw_bytes: bytes, source: str) -> Scenario:
-    try:
-        data = tomllib.loads(raw_bytes.decode("utf-8"))
-    except UnicodeDecodeError as e:
-        raise ConfigError(source, "<toml>", f"not UTF-8 text: {e}") from e
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(source, "<toml>", f"invalid TOML: {e}") from e
-    return scenario_from_mapping(data, source)
+    return scenario_from_mapping(parse_toml(raw_bytes, source), source)
 
 
 def builtin_scenarios() -> tuple[str, ...]:
@@ -335,7 +331,7 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str) -> Scenario:
 
 
 # Per-field rules of FlockParams/AdmmParams: (predicate, reason when it fails).
-_Rule = tuple[Callable[[Any], bool], str]
+
 _FLOCK_RULES: dict[str, _Rule] = {
     "dim": (lambda v: v in (2, 3), "must be 2 or 3"),
     "sample_time_s": (lambda v: v > 0.0, "must be > 0"),
@@ -363,38 +359,8 @@ _ADMM_RULES: dict[str, _Rule] = {
 }
 
 
-def _dataclass_values(
-    p: _Parser, raw: object, cls: type[Any], prefix: str, rules: dict[str, _Rule]
-) -> dict[str, Any]:
-    """Typed values of dataclass ``cls`` from table ``raw``; the type of each field is
-    that of its default (int, float or str), missing fields keep the default."""
-    table = p.table(raw, prefix)
-    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
-    p.no_unknown(table, tuple(defaults), prefix)
-    values: dict[str, Any] = {}
-    for key, default in defaults.items():
-        dotted = f"{prefix}.{key}"
-        value = table.get(key, default)
-        parsed: Any
-        if isinstance(default, bool):
-            parsed = p.boolean(value, dotted)
-        elif isinstance(default, int):
-            parsed = p.integer(value, dotted)
-        elif isinstance(default, float):
-            parsed = p.number(value, dotted)
-        elif isinstance(default, str):
-            parsed = p.string(value, dotted)
-        else:  # pragma: no cover - a new field type needs a parser here
-            raise TypeError(f"{cls.__name__}.{key}: unsupported field type")
-        rule = rules.get(key)
-        if rule is not None and not rule[0](parsed):
-            raise ConfigError(p.source, dotted, f"{rule[1]}, got {parsed!r}")
-        values[key] = parsed
-    return values
-
-
 def _flock_params(p: _Parser, raw: object) -> FlockParams:
-    values = _dataclass_values(p, raw, FlockParams, "flock", _FLOCK_RULES)
+    values = dataclass_values(p, raw, FlockParams, "flock", _FLOCK_RULES)
     if values["r_comm_m"] <= values["r_sep_m"]:
         raise ConfigError(
             p.source,
@@ -405,7 +371,7 @@ def _flock_params(p: _Parser, raw: object) -> FlockParams:
 
 
 def _admm_params(p: _Parser, raw: object) -> AdmmParams:
-    return AdmmParams(**_dataclass_values(p, raw, AdmmParams, "admm", _ADMM_RULES))
+    return AdmmParams(**dataclass_values(p, raw, AdmmParams, "admm", _ADMM_RULES))
 
 
 def _obstacles(p: _Parser, raw: object, flock: FlockParams) -> tuple[Obstacle, ...]:
@@ -547,90 +513,3 @@ def _random_positions(
 
 
 # --------------------------------------------------------------------------- primitives
-
-
-def _kind(value: object) -> str:
-    """TOML-ish name of a value's type for error messages."""
-    if isinstance(value, bool):
-        return "a boolean"
-    if isinstance(value, int):
-        return "an integer"
-    if isinstance(value, float):
-        return "a float"
-    if isinstance(value, str):
-        return "a string"
-    if isinstance(value, list):
-        return "an array"
-    if isinstance(value, dict):
-        return "a table"
-    return f"a {type(value).__name__}"
-
-
-@dataclass(frozen=True, slots=True)
-class _Parser:
-    """Typed accessors that raise ConfigError(source, dotted key, reason)."""
-
-    source: str
-
-    def fail(self, key: str, reason: str) -> ConfigError:
-        return ConfigError(self.source, key, reason)
-
-    def table(self, value: object, key: str) -> dict[str, Any]:
-        if not isinstance(value, dict):
-            raise self.fail(key or "<root>", f"must be a table, got {_kind(value)}")
-        for sub in value:
-            if not isinstance(sub, str):
-                raise self.fail(key or "<root>", f"has a non-string key {sub!r}")
-        return value
-
-    def no_unknown(
-        self, table: Mapping[str, object], allowed: tuple[str, ...], prefix: str
-    ) -> None:
-        for key in table:
-            if key not in allowed:
-                dotted = f"{prefix}.{key}" if prefix else key
-                raise self.fail(dotted, f"unknown key; allowed: {', '.join(allowed)}")
-
-    def required(self, table: Mapping[str, object], key: str, prefix: str) -> object:
-        dotted = f"{prefix}.{key}" if prefix else key
-        if key not in table:
-            raise self.fail(dotted, "missing")
-        return table[key]
-
-    def boolean(self, value: object, key: str) -> bool:
-        if not isinstance(value, bool):
-            raise self.fail(key, f"must be a boolean, got {_kind(value)}")
-        return value
-
-    def integer(self, value: object, key: str) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(key, f"must be an integer, got {_kind(value)}")
-        return value
-
-    def number(self, value: object, key: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(key, f"must be a number, got {_kind(value)}")
-        out = float(value)
-        if not math.isfinite(out):
-            raise self.fail(key, f"must be finite, got {out}")
-        return out
-
-    def string(self, value: object, key: str) -> str:
-        if not isinstance(value, str):
-            raise self.fail(key, f"must be a string, got {_kind(value)}")
-        return value
-
-    def vector(self, value: object, dim: int, key: str) -> np.ndarray:
-        if not isinstance(value, list):
-            raise self.fail(key, f"must be an array of {dim} numbers, got {_kind(value)}")
-        if len(value) != dim:
-            raise self.fail(key, f"must have flock.dim = {dim} entries, got {len(value)}")
-        return np.array([self.number(v, key) for v in value], dtype=np.float64)
-
-    def matrix(self, value: object, dim: int, key: str) -> np.ndarray:
-        if not isinstance(value, list):
-            raise self.fail(key, f"must be an array of {dim}-vectors, got {_kind(value)}")
-        if len(value) == 0:
-            raise self.fail(key, "must list at least one vehicle")
-        rows = [self.vector(row, dim, f"{key}[{i}]") for i, row in enumerate(value)]
-        return np.stack(rows)
