@@ -291,8 +291,8 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str) -> Scenario:
     if seed < 0:
         raise ConfigError(source, "scenario.seed", f"must be >= 0, got {seed}")
 
-    flock = _flock_params(p, root.get("flock", {}))
-    admm = _admm_params(p, root.get("admm", {}))
+    flock = parse_flock_params(p, root.get("flock", {}))
+    admm = parse_admm_params(p, root.get("admm", {}))
     dim = flock.dim
 
     reference_table = p.table(p.required(root, "reference", ""), "reference")
@@ -359,7 +359,8 @@ _ADMM_RULES: dict[str, _Rule] = {
 }
 
 
-def _flock_params(p: _Parser, raw: object) -> FlockParams:
+def parse_flock_params(p: _Parser, raw: object) -> FlockParams:
+    """[flock] table → :class:`FlockParams` (also used by mission files)."""
     values = dataclass_values(p, raw, FlockParams, "flock", _FLOCK_RULES)
     if values["r_comm_m"] <= values["r_sep_m"]:
         raise ConfigError(
@@ -370,7 +371,8 @@ def _flock_params(p: _Parser, raw: object) -> FlockParams:
     return FlockParams(**values)
 
 
-def _admm_params(p: _Parser, raw: object) -> AdmmParams:
+def parse_admm_params(p: _Parser, raw: object) -> AdmmParams:
+    """[admm] table → :class:`AdmmParams` (also used by mission files)."""
     return AdmmParams(**dataclass_values(p, raw, AdmmParams, "admm", _ADMM_RULES))
 
 

@@ -1,0 +1,122 @@
+"""Message transport between controller worker threads.
+
+Each worker owns one :class:`Mailbox`; the only way to reach another worker is to put
+a frozen message into its mailbox through :class:`QueueTransport`. Workers wait for
+the messages of one ADMM phase with a deadline and keep early messages (of a later
+phase) for later, so a slow neighbour never makes a worker read stale data.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from collections.abc import Callable, Collection, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from groundstation.control.admm import Message
+
+
+@dataclass(frozen=True, slots=True)
+class Departed:
+    """Worker ``sender`` will send nothing more in step k (it failed)."""
+
+    sender: int
+    receiver: int
+    k: int
+
+
+class Mailbox:
+    """The inbox of one worker: a thread-safe queue plus the early messages it holds."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._held: list[Any] = []
+        self._clock = clock
+
+    def put(self, message: object) -> None:
+        """Deliver ``message`` (any thread)."""
+        self._queue.put(message)
+
+    def get(self, deadline_s: float) -> object | None:
+        """The next message not held back, or None once ``deadline_s`` has passed."""
+        if self._held:
+            return self._held.pop(0)
+        timeout = deadline_s - self._clock()
+        if timeout <= 0.0:
+            try:
+                return self._queue.get_nowait()
+            except queue.Empty:
+                return None
+        try:
+            return self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def collect(
+        self,
+        accept: Callable[[object], bool],
+        keep: Callable[[object], bool],
+        senders: Collection[int],
+        deadline_s: float,
+        step: int | None = None,
+    ) -> list[Any]:
+        """Messages for which ``accept`` holds, one per sender in ``senders``.
+
+        Waits until every sender has delivered or the deadline passes. Messages that
+        ``keep`` says belong to a later phase are held for the next call; everything
+        else (stale iterations, duplicates) is dropped. A :class:`Departed` notice of
+        step ``step`` takes its sender off the list (and is held for later phases).
+        """
+        wanted = set(senders)
+        got: dict[int, Any] = {}
+        later: list[Any] = []
+        held, self._held = self._held, []
+        pending = list(held)
+        while wanted - got.keys():
+            if pending:
+                msg: object | None = pending.pop(0)
+            else:
+                timeout = deadline_s - self._clock()
+                try:
+                    msg = (
+                        self._queue.get(timeout=timeout)
+                        if timeout > 0.0
+                        else self._queue.get_nowait()
+                    )
+                except queue.Empty:
+                    break
+            if isinstance(msg, Departed):
+                # The sender gave up on this step: nobody waits for it any more.
+                if msg.k == step:
+                    wanted.discard(msg.sender)
+                    later.append(msg)
+                elif msg.k > step:
+                    later.append(msg)
+                continue
+            if accept(msg):
+                sender = int(getattr(msg, "sender", -1))
+                if sender in wanted and sender not in got:
+                    got[sender] = msg
+            elif keep(msg):
+                later.append(msg)
+        self._held = later + pending
+        return [got[s] for s in sorted(got)]
+
+
+class QueueTransport:
+    """Carries ADMM messages between worker threads, one mailbox per vehicle index."""
+
+    def __init__(self, mailboxes: Mapping[int, Mailbox]) -> None:
+        self._boxes = dict(mailboxes)
+        self.sent = 0
+
+    def send(self, message: Message | Departed) -> None:
+        """Deliver ``message`` to its receiver's mailbox (dropped if it has none)."""
+        box = self._boxes.get(message.receiver)
+        if box is not None:
+            box.put(message)
+            self.sent += 1
+
+
+__all__ = ["Departed", "Mailbox", "QueueTransport"]

@@ -1,0 +1,426 @@
+"""One controller worker thread per vehicle, and the flock controller that drives them.
+
+A :class:`ControllerWorker` owns its vehicle's
+:class:`~groundstation.control.admm.LocalController` (its problem, solver workspaces,
+multipliers and plans). No other thread touches it: the worker hears of a new step as
+a :class:`StepCommand` in its mailbox, talks to its neighbours only through ADMM
+messages (22)-(24) in their mailboxes, and reports its residual of (12) and its result
+to the coordinator's mailbox. The coordinator (:class:`ThreadedDmpc`, on the station's
+control thread) answers every iteration with a :class:`Decision` (stop when every
+residual is <= ε, as (12) requires of all vehicles) and collects the results.
+
+Every wait has the step's deadline: a worker that is late or dead delays nobody past
+it. Its neighbours carry on with the plans they have; its own vehicle gets no result
+this step (the station's safety layer decides what it does).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from groundstation.control.admm import (
+    ConsensusMessage,
+    LocalController,
+    LocalResult,
+    PlanMessage,
+    StateAnnouncement,
+)
+from groundstation.control.dmpc import DmpcController
+from groundstation.control.graph import neighbour_sets
+from groundstation.control.model import DoubleIntegrator
+from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.control.problem import obstacle_predictions, reference_trajectory
+from groundstation.control.types import FloatArray, Obstacle, Reference
+from groundstation.runtime.transport import Departed, Mailbox, QueueTransport
+
+# --------------------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True, slots=True)
+class StepCommand:
+    """Start control step k (coordinator → worker).
+
+    Attributes:
+        k: Step index.
+        state: (2m,) measured state of the worker's vehicle.
+        reference_traj: (H+1, 2m) reference over the horizon.
+        neighbours: N_i(k) among the vehicles under flock control.
+        obstacle_position_m: (n_o, H, m) predicted obstacle positions (17).
+        obstacle_radius_m: (n_o,) their radii.
+        deadline_s: Station time by which the result must be in.
+    """
+
+    k: int
+    state: FloatArray
+    reference_traj: FloatArray
+    neighbours: tuple[int, ...]
+    obstacle_position_m: FloatArray
+    obstacle_radius_m: FloatArray
+    deadline_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class ResidualReport:
+    """A worker's residual of (12) after iteration ``iteration`` (worker → coordinator)."""
+
+    sender: int
+    k: int
+    iteration: int
+    residual: float
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """Whether to stop after iteration ``iteration`` (coordinator → worker)."""
+
+    k: int
+    iteration: int
+    stop: bool
+
+
+@dataclass(frozen=True, slots=True)
+class WorkerResult:
+    """What worker ``sender`` applies at step k (worker → coordinator).
+
+    Attributes:
+        sender: Vehicle index.
+        k: Step index.
+        result: The local controller's result, or None if it raised.
+        iterations: ADMM iterations it ran.
+        error: The exception (type and message) if it raised, else None.
+        finished_s: Station time at which it finished.
+    """
+
+    sender: int
+    k: int
+    result: LocalResult | None
+    iterations: int
+    error: str | None
+    finished_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class _Shutdown:
+    """Ask a worker to end its thread."""
+
+
+# --------------------------------------------------------------------------- worker
+
+
+class ControllerWorker:
+    """The thread that runs one vehicle's local controller.
+
+    Args:
+        controller: The local controller; the worker becomes its only user.
+        mailbox: The worker's inbox.
+        transport: Where ADMM messages to the neighbours go.
+        coordinator: The coordinator's inbox.
+        max_iterations: ADMM iteration cap.
+        clock: Station monotonic clock.
+    """
+
+    def __init__(
+        self,
+        controller: LocalController,
+        mailbox: Mailbox,
+        transport: QueueTransport,
+        coordinator: Mailbox,
+        max_iterations: int,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.vehicle = controller.vehicle
+        self._ctrl = controller
+        self._box = mailbox
+        self._transport = transport
+        self._coordinator = coordinator
+        self._cap = max_iterations
+        self._clock = clock
+        self._thread = threading.Thread(
+            target=self._run, name=f"controller-{self.vehicle}", daemon=True
+        )
+
+    def start(self) -> None:
+        """Start the thread."""
+        self._thread.start()
+
+    def join(self, timeout_s: float) -> None:
+        """Wait for the thread to end after a shutdown."""
+        self._thread.join(timeout_s)
+
+    @property
+    def alive(self) -> bool:
+        """Whether the thread is running."""
+        return self._thread.is_alive()
+
+    def _run(self) -> None:
+        while True:
+            msg = self._box.get(self._clock() + 3600.0)
+            if isinstance(msg, _Shutdown):
+                return
+            if not isinstance(msg, StepCommand):
+                continue  # a message of a step that is over
+            try:
+                result, iterations = self._step(msg)
+                error = None
+            except Exception as e:  # reported to the coordinator, never swallowed
+                for j in msg.neighbours:  # so that no neighbour waits for it
+                    self._transport.send(Departed(self.vehicle, j, msg.k))
+                result, iterations = None, 0
+                error = f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=4)}"
+            self._coordinator.put(
+                WorkerResult(self.vehicle, msg.k, result, iterations, error, self._clock())
+            )
+
+    def _step(self, cmd: StepCommand) -> tuple[LocalResult, int]:
+        ctrl, k, deadline = self._ctrl, cmd.k, cmd.deadline_s
+        for ann in ctrl.announce(k, cmd.state, cmd.reference_traj, cmd.neighbours):
+            self._transport.send(ann)
+        anns = self._box.collect(
+            lambda m: isinstance(m, StateAnnouncement) and m.k == k,
+            lambda m: _later(m, k, 0),
+            cmd.neighbours,
+            deadline,
+            k,
+        )
+        ctrl.begin_step(cmd.reference_traj, anns, cmd.obstacle_position_m, cmd.obstacle_radius_m)
+        members = tuple(a.sender for a in anns)
+        iterations = 0
+        for it in range(1, self._cap + 1):
+            iterations = it
+            for plan in ctrl.solve():  # (22)
+                self._transport.send(plan)
+            plans = self._box.collect(
+                lambda m, it=it: isinstance(m, PlanMessage) and m.k == k and m.iteration == it,
+                lambda m, it=it: _later(m, k, 3 * it - 2),
+                members,
+                deadline,
+                k,
+            )
+            for z in ctrl.average(plans):  # (23)
+                self._transport.send(z)
+            zs = self._box.collect(
+                lambda m, it=it: isinstance(m, ConsensusMessage) and m.k == k and m.iteration == it,
+                lambda m, it=it: _later(m, k, 3 * it - 1),
+                members,
+                deadline,
+                k,
+            )
+            residual = ctrl.update(zs)  # (24)
+            self._coordinator.put(ResidualReport(self.vehicle, k, it, residual))
+            decision = self._box.collect(
+                lambda m, it=it: isinstance(m, Decision) and m.k == k and m.iteration == it,
+                lambda m, it=it: _later(m, k, 3 * it),
+                (-1,),
+                deadline,
+                k,
+            )
+            if not decision or decision[0].stop:
+                break
+        return ctrl.finish_step(), iterations
+
+
+def _phase(msg: object) -> int:
+    """Order of a message within a step: announcement, then per iteration plan,
+    consensus, decision."""
+    if isinstance(msg, StateAnnouncement):
+        return 0
+    it = int(getattr(msg, "iteration", 0))
+    if isinstance(msg, PlanMessage):
+        return 3 * it - 2
+    if isinstance(msg, ConsensusMessage):
+        return 3 * it - 1
+    return 3 * it
+
+
+def _later(msg: object, k: int, phase: int) -> bool:
+    """Whether ``msg`` belongs after phase ``phase`` of step k and must be kept."""
+    if isinstance(msg, StepCommand | _Shutdown):
+        return True
+    mk = getattr(msg, "k", None)
+    if mk is None:
+        return False
+    return bool(mk > k or (mk == k and _phase(msg) > phase))
+
+
+# --------------------------------------------------------------------------- coordinator
+
+
+@dataclass(frozen=True, slots=True)
+class FlockStepResult:
+    """What one threaded DMPC step produced.
+
+    Attributes:
+        inputs: Vehicle index → u_i(k) (m,) for every worker that answered in time.
+        fallback: Vehicle index → whether its input is a fallback.
+        infeasible: Infeasible QP solves in the step.
+        errors: Vehicle index → error text of a worker that raised.
+        late: Vehicles whose worker did not answer by the deadline.
+        iterations: ADMM iterations of the step (the coordinator's count).
+        residual: Largest residual reported in the last iteration.
+        compute_ms: Wall time of the step.
+        solver_ms: Time inside QP solvers, summed over workers.
+    """
+
+    inputs: Mapping[int, FloatArray]
+    fallback: Mapping[int, bool]
+    infeasible: int
+    errors: Mapping[int, str]
+    late: tuple[int, ...]
+    iterations: int
+    residual: float
+    compute_ms: float
+    solver_ms: float
+
+
+ControllerFactory = Callable[[FlockParams, AdmmParams, int], Sequence[LocalController]]
+
+
+def default_controllers(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
+    """The local controllers of Algorithm 1, built exactly as :class:`DmpcController` does."""
+    return DmpcController(flock, admm, n).controllers
+
+
+class ThreadedDmpc:
+    """DMPC-ADMM over worker threads: the runtime's flock controller.
+
+    Args:
+        flock: Model, limits and radii.
+        admm: ADMM settings.
+        n_vehicles: Number of vehicles (worker i controls vehicle i).
+        clock: Station monotonic clock.
+        controllers: Builds the local controllers (tests inject faulty ones).
+    """
+
+    def __init__(
+        self,
+        flock: FlockParams,
+        admm: AdmmParams,
+        n_vehicles: int,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        controllers: ControllerFactory = default_controllers,
+    ) -> None:
+        self.flock = flock
+        self.admm = admm
+        self._clock = clock
+        self._model = DoubleIntegrator(flock.dim, flock.sample_time_s)
+        self._coordinator = Mailbox(clock)
+        self._boxes = {i: Mailbox(clock) for i in range(n_vehicles)}
+        transport = QueueTransport(self._boxes)
+        self._workers = [
+            ControllerWorker(
+                c, self._boxes[c.vehicle], transport, self._coordinator, admm.max_iterations, clock
+            )
+            for c in controllers(flock, admm, n_vehicles)
+        ]
+        for w in self._workers:
+            w.start()
+        self._k = 0
+
+    def close(self) -> None:
+        """End every worker thread."""
+        for box in self._boxes.values():
+            box.put(_Shutdown())
+        for w in self._workers:
+            w.join(2.0)
+
+    def step(
+        self,
+        states: Mapping[int, FloatArray],
+        reference: Reference,
+        obstacles: Sequence[Obstacle],
+        deadline_s: float,
+    ) -> FlockStepResult:
+        """One step of Algorithm 1 for the vehicles in ``states`` (index → (2m,) state).
+
+        Vehicles not in ``states`` take no part (the caller lists them as obstacles).
+        """
+        start = self._clock()
+        k = self._k
+        self._k += 1
+        flock = self.flock
+        active = sorted(states)
+        ref = reference_trajectory(self._model, reference.stacked(), flock.horizon)
+        obs_pos, obs_r = obstacle_predictions(
+            [(o.position_m, o.velocity_mps, o.radius_m) for o in obstacles],
+            flock.sample_time_s,
+            flock.horizon,
+            flock.dim,
+        )
+        positions = np.array([states[i][: flock.dim] for i in active]).reshape(-1, flock.dim)
+        local = neighbour_sets(positions, flock.r_comm_m) if active else []
+        for a, i in enumerate(active):
+            nbrs = tuple(active[b] for b in local[a])
+            self._boxes[i].put(
+                StepCommand(k, np.asarray(states[i], float), ref, nbrs, obs_pos, obs_r, deadline_s)
+            )
+
+        iterations = 0
+        residual = 0.0
+        finished: dict[int, WorkerResult] = {}
+        running = set(active)
+        for it in range(1, self.admm.max_iterations + 1):
+            msgs = self._coordinator.collect(
+                lambda m, it=it: (
+                    (isinstance(m, ResidualReport) and m.k == k and m.iteration == it)
+                    or (isinstance(m, WorkerResult) and m.k == k)
+                ),
+                lambda m, it=it: isinstance(m, ResidualReport) and m.k == k and m.iteration > it,
+                running,
+                deadline_s,
+            )
+            reports = [m for m in msgs if isinstance(m, ResidualReport)]
+            for m in msgs:
+                if isinstance(m, WorkerResult):  # it raised (or ended) instead of reporting
+                    finished[m.sender] = m
+                    running.discard(m.sender)
+            if not reports:
+                break
+            iterations = it
+            residual = max(r.residual for r in reports)
+            stop = (
+                residual <= self.admm.epsilon  # (12) for every vehicle
+                or it == self.admm.max_iterations
+                or len(reports) < len(running)  # someone is late: finish by the deadline
+            )
+            for r in reports:
+                self._boxes[r.sender].put(Decision(k, it, stop))
+            if stop:
+                break
+        for msg in self._coordinator.collect(
+            lambda m: isinstance(m, WorkerResult) and m.k == k,
+            lambda m: False,
+            running - finished.keys(),
+            deadline_s,
+        ):
+            finished[msg.sender] = msg
+        inputs = {i: r.result.input_mps2 for i, r in finished.items() if r.result is not None}
+        return FlockStepResult(
+            inputs=inputs,
+            fallback={i: r.result.fallback for i, r in finished.items() if r.result is not None},
+            infeasible=sum(r.result.infeasible for r in finished.values() if r.result is not None),
+            errors={i: r.error for i, r in finished.items() if r.error is not None},
+            late=tuple(i for i in active if i not in finished),
+            iterations=iterations,
+            residual=residual,
+            compute_ms=1e3 * (self._clock() - start),
+            solver_ms=sum(r.result.solver_ms for r in finished.values() if r.result is not None),
+        )
+
+
+__all__ = [
+    "ControllerWorker",
+    "Decision",
+    "FlockStepResult",
+    "ResidualReport",
+    "StepCommand",
+    "ThreadedDmpc",
+    "WorkerResult",
+    "default_controllers",
+]

@@ -1,0 +1,102 @@
+"""Controller workers in threads: same answers as the single-threaded DMPC, and faults
+that stay with their own vehicle."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+
+from groundstation.control.admm import LocalController
+from groundstation.control.dmpc import DmpcController
+from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.runtime.workers import ThreadedDmpc, default_controllers
+from sim.flock import step_flock
+from sim.scenario import load_builtin
+
+
+@pytest.fixture
+def paper():
+    return load_builtin("paper")
+
+
+def _run_both(scenario, steps: int):
+    n = scenario.initial_state.n
+    ref = DmpcController(scenario.flock, scenario.admm, n)
+    threaded = ThreadedDmpc(scenario.flock, scenario.admm, n)
+    try:
+        state = scenario.initial_state
+        reference = scenario.reference
+        worst = 0.0
+        for _ in range(steps):
+            out = ref.step(state, reference, scenario.obstacles)
+            x = state.stacked()
+            res = threaded.step(
+                {i: x[i] for i in range(n)},
+                reference,
+                scenario.obstacles,
+                deadline_s=time.monotonic() + 5.0,
+            )
+            assert not res.late and not res.errors
+            u = np.vstack([res.inputs[i] for i in range(n)])
+            worst = max(worst, float(np.max(np.abs(u - out.input_mps2))))
+            assert res.iterations == out.stats.iterations
+            state = step_flock(state, out.input_mps2, scenario.flock.sample_time_s)
+            reference = reference.at(scenario.flock.sample_time_s)
+        return worst
+    finally:
+        threaded.close()
+
+
+def test_threaded_workers_apply_the_inputs_of_the_synchronous_controller(paper) -> None:
+    assert _run_both(paper, steps=8) < 1e-9
+
+
+class _Raising(LocalController):
+    def solve(self):  # type: ignore[override]
+        raise RuntimeError("solver exploded")
+
+
+def _one_raises(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
+    ctrls = list(default_controllers(flock, admm, n))
+    ctrls[2].__class__ = _Raising
+    return ctrls
+
+
+def test_a_worker_that_raises_is_reported_and_the_others_still_answer(paper) -> None:
+    n = paper.initial_state.n
+    threaded = ThreadedDmpc(paper.flock, paper.admm, n, controllers=_one_raises)
+    try:
+        x = paper.initial_state.stacked()
+        start = time.monotonic()
+        res = threaded.step(
+            {i: x[i] for i in range(n)}, paper.reference, paper.obstacles, deadline_s=start + 2.0
+        )
+        assert set(res.errors) == {2}
+        assert "solver exploded" in res.errors[2]
+        assert set(res.inputs) == set(range(n)) - {2}
+        assert all(
+            np.linalg.norm(u) <= paper.flock.max_accel_mps2 + 1e-9 for u in res.inputs.values()
+        )
+        assert time.monotonic() - start < 2.5
+    finally:
+        threaded.close()
+
+
+def test_vehicles_left_out_take_no_part(paper) -> None:
+    n = paper.initial_state.n
+    threaded = ThreadedDmpc(paper.flock, paper.admm, n)
+    try:
+        x = paper.initial_state.stacked()
+        res = threaded.step(
+            {i: x[i] for i in range(n) if i != 4},
+            paper.reference,
+            paper.obstacles,
+            deadline_s=time.monotonic() + 5.0,
+        )
+        assert set(res.inputs) == set(range(n)) - {4}
+        assert not res.late
+    finally:
+        threaded.close()
