@@ -88,7 +88,7 @@ class Mailbox:
                     break
             if isinstance(msg, Departed):
                 # The sender gave up on this step: nobody waits for it any more.
-                if msg.k == step:
+                if step is None or msg.k == step:
                     wanted.discard(msg.sender)
                     later.append(msg)
                 elif msg.k > step:

@@ -196,8 +196,8 @@ class ControllerWorker:
             for plan in ctrl.solve():  # (22)
                 self._transport.send(plan)
             plans = self._box.collect(
-                lambda m, it=it: isinstance(m, PlanMessage) and m.k == k and m.iteration == it,
-                lambda m, it=it: _later(m, k, 3 * it - 2),
+                _of(PlanMessage, k, it),
+                _after(k, 3 * it - 2),
                 members,
                 deadline,
                 k,
@@ -205,8 +205,8 @@ class ControllerWorker:
             for z in ctrl.average(plans):  # (23)
                 self._transport.send(z)
             zs = self._box.collect(
-                lambda m, it=it: isinstance(m, ConsensusMessage) and m.k == k and m.iteration == it,
-                lambda m, it=it: _later(m, k, 3 * it - 1),
+                _of(ConsensusMessage, k, it),
+                _after(k, 3 * it - 1),
                 members,
                 deadline,
                 k,
@@ -214,8 +214,8 @@ class ControllerWorker:
             residual = ctrl.update(zs)  # (24)
             self._coordinator.put(ResidualReport(self.vehicle, k, it, residual))
             decision = self._box.collect(
-                lambda m, it=it: isinstance(m, Decision) and m.k == k and m.iteration == it,
-                lambda m, it=it: _later(m, k, 3 * it),
+                _of(Decision, k, it),
+                _after(k, 3 * it),
                 (-1,),
                 deadline,
                 k,
@@ -238,6 +238,24 @@ def _phase(msg: object) -> int:
     return 3 * it
 
 
+def _of(kind: type, k: int, iteration: int) -> Callable[[object], bool]:
+    """Predicate: a ``kind`` message of step k and ADMM iteration ``iteration``."""
+
+    def accept(msg: object) -> bool:
+        return (
+            isinstance(msg, kind)
+            and getattr(msg, "k", None) == k
+            and getattr(msg, "iteration", None) == iteration
+        )
+
+    return accept
+
+
+def _after(k: int, phase: int) -> Callable[[object], bool]:
+    """Predicate: a message that belongs after phase ``phase`` of step k."""
+    return lambda msg: _later(msg, k, phase)
+
+
 def _later(msg: object, k: int, phase: int) -> bool:
     """Whether ``msg`` belongs after phase ``phase`` of step k and must be kept."""
     if isinstance(msg, StepCommand | _Shutdown):
@@ -249,6 +267,15 @@ def _later(msg: object, k: int, phase: int) -> bool:
 
 
 # --------------------------------------------------------------------------- coordinator
+
+
+def _report_or_result(k: int, iteration: int) -> Callable[[object], bool]:
+    report = _of(ResidualReport, k, iteration)
+    return lambda m: report(m) or (isinstance(m, WorkerResult) and m.k == k)
+
+
+def _report_after(k: int, iteration: int) -> Callable[[object], bool]:
+    return lambda m: isinstance(m, ResidualReport) and m.k == k and m.iteration > iteration
 
 
 @dataclass(frozen=True, slots=True)
@@ -367,11 +394,8 @@ class ThreadedDmpc:
         running = set(active)
         for it in range(1, self.admm.max_iterations + 1):
             msgs = self._coordinator.collect(
-                lambda m, it=it: (
-                    (isinstance(m, ResidualReport) and m.k == k and m.iteration == it)
-                    or (isinstance(m, WorkerResult) and m.k == k)
-                ),
-                lambda m, it=it: isinstance(m, ResidualReport) and m.k == k and m.iteration > it,
+                _report_or_result(k, it),
+                _report_after(k, it),
                 running,
                 deadline_s,
             )
