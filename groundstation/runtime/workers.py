@@ -363,10 +363,13 @@ class ThreadedDmpc:
         reference: Reference,
         obstacles: Sequence[Obstacle],
         deadline_s: float,
+        on_result: Callable[[WorkerResult], None] | None = None,
     ) -> FlockStepResult:
         """One step of Algorithm 1 for the vehicles in ``states`` (index → (2m,) state).
 
         Vehicles not in ``states`` take no part (the caller lists them as obstacles).
+        ``on_result`` is called (on this thread) with each worker's result as soon as it
+        is in, so a late worker holds back only its own vehicle's setpoint.
         """
         start = self._clock()
         k = self._k
@@ -417,13 +420,19 @@ class ThreadedDmpc:
                 self._boxes[r.sender].put(Decision(k, it, stop))
             if stop:
                 break
-        for msg in self._coordinator.collect(
-            lambda m: isinstance(m, WorkerResult) and m.k == k,
-            lambda m: False,
-            running - finished.keys(),
-            deadline_s,
-        ):
-            finished[msg.sender] = msg
+        for msg in finished.values():
+            if on_result is not None:
+                on_result(msg)
+        waiting = running - finished.keys()
+        while waiting:  # hand each result on as soon as it is in
+            got = self._coordinator.get(deadline_s)
+            if got is None:
+                break
+            if isinstance(got, WorkerResult) and got.k == k and got.sender in waiting:
+                finished[got.sender] = got
+                waiting.discard(got.sender)
+                if on_result is not None:
+                    on_result(got)
         inputs = {i: r.result.input_mps2 for i, r in finished.items() if r.result is not None}
         return FlockStepResult(
             inputs=inputs,

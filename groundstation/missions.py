@@ -1,0 +1,550 @@
+"""Mission files: a strict TOML loader into a frozen :class:`Mission`.
+
+A mission names the vehicles and how to reach them, the controller, the limits, the
+geofence and the interlock actions, and the sequence to fly. Every key is checked
+before anything connects: an unknown key, a wrong type, a missing vehicle address or
+a fence that does not contain the start positions is a
+:class:`~groundstation.errors.ConfigError` naming the file and the dotted key::
+
+    [mission]        name (str), pose_source ("mavlink"), setpoint_rate_hz (>= 10),
+                     connect_timeout_s, ready_timeout_s, command_timeout_s,
+                     altitude_gain (1/s, vertical hold)
+    [flock]          FlockParams by name (dim must be 2: the flock flies in the
+                     horizontal plane at the takeoff altitude); sample_time_s is the
+                     control period
+    [admm]           AdmmParams by name
+    [limits]         max_climb_mps, max_descent_mps, max_vertical_accel_mps2
+                     (horizontal limits are flock.max_speed_mps / max_accel_mps2)
+    [reference]      position_m, velocity_mps, waypoints_m = [[x, y], ...] (optional)
+    [[obstacles]]    position_m, velocity_mps (default 0), radius_m (default r_obs_m)
+    [geofence]       min_m + max_m (a box) or polygon_m = [[x, y], ...];
+                     altitude_min_m, altitude_max_m
+    [interlocks]     InterlockConfig fields; [interlocks.actions] kind = "hold" | ...
+    [signing]        key_hex (64 hex digits) or key_file (a file of 32 bytes or hex)
+    [[vehicles]]     id, address (pymavlink connection string), sysid, start_m,
+                     bridge ("mavlink"), autopilot ("ardupilot" | "px4")
+    [[sequence]]     action = connect | prearm | arm | takeoff (altitude_m) |
+                     flock (duration_s) | land; default: all six in that order
+
+Positions are world ENU metres; ``start_m`` is where each vehicle stands before takeoff.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridges.base import FloatArray
+from groundstation.config import TomlParser, dataclass_values, kind_of, read_toml
+from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.control.types import Obstacle, Reference, frozen_array
+from groundstation.safety.choke import VehicleLimits
+from groundstation.safety.fence import Geofence
+from groundstation.safety.monitors import KINDS, Action, InterlockConfig
+from sim.scenario import parse_admm_params, parse_flock_params
+
+ACTIONS = ("connect", "prearm", "arm", "takeoff", "flock", "land")
+BRIDGES = ("mavlink",)
+AUTOPILOTS = ("ardupilot", "px4")
+POSE_SOURCES = ("mavlink",)
+
+_TOP = (
+    "mission",
+    "flock",
+    "admm",
+    "limits",
+    "reference",
+    "obstacles",
+    "geofence",
+    "interlocks",
+    "signing",
+    "vehicles",
+    "sequence",
+)
+_VEHICLE_KEYS = ("id", "address", "sysid", "start_m", "bridge", "autopilot")
+_STEP_KEYS = ("action", "altitude_m", "duration_s")
+_REFERENCE_KEYS = ("position_m", "velocity_mps", "waypoints_m")
+_FENCE_KEYS = ("min_m", "max_m", "polygon_m", "altitude_min_m", "altitude_max_m")
+_SIGNING_KEYS = ("key_hex", "key_file")
+_ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
+
+
+@dataclass(frozen=True, slots=True)
+class MissionSettings:
+    """The [mission] table.
+
+    Attributes:
+        name: Short name, used in logs.
+        pose_source: Where poses come from (``"mavlink"``: the vehicles' telemetry).
+        setpoint_rate_hz: Rate at which bridges re-send the latest setpoint.
+        connect_timeout_s: Per vehicle, until its first heartbeat.
+        ready_timeout_s: Per vehicle, until its estimator is ready.
+        command_timeout_s: Per command (mode, arm, takeoff) including retries.
+        altitude_gain: Vertical velocity per metre of altitude error (1/s).
+        takeoff_tolerance_m: A vehicle has taken off when this close to the altitude.
+    """
+
+    name: str = "mission"
+    pose_source: str = "mavlink"
+    setpoint_rate_hz: float = 20.0
+    connect_timeout_s: float = 10.0
+    ready_timeout_s: float = 30.0
+    command_timeout_s: float = 5.0
+    altitude_gain: float = 1.0
+    takeoff_tolerance_m: float = 0.15
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleSpec:
+    """One vehicle of the mission.
+
+    Attributes:
+        vehicle_id: The mission's name of it (unique).
+        address: Connection string of its bridge, e.g. ``udpout:127.0.0.1:14560``.
+        sysid: Its MAVLink system id.
+        start_enu_m: (2,) where it stands before takeoff (world xy).
+        bridge: Bridge kind (``"mavlink"``).
+        autopilot: ``"ardupilot"`` or ``"px4"``.
+    """
+
+    vehicle_id: str
+    address: str
+    sysid: int
+    start_enu_m: FloatArray
+    bridge: str = "mavlink"
+    autopilot: str = "ardupilot"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "start_enu_m", frozen_array(self.start_enu_m, shape=(2,)))
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    """One entry of the mission sequence.
+
+    Attributes:
+        action: One of :data:`ACTIONS`.
+        altitude_m: Takeoff altitude above the ground (``takeoff`` only).
+        duration_s: How long to flock (``flock`` only).
+    """
+
+    action: str
+    altitude_m: float | None = None
+    duration_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ReferencePlan:
+    """The flock's reference x_r over time: constant velocity, or along waypoints.
+
+    Without waypoints the reference moves at ``velocity_mps`` for ever. With
+    waypoints it goes from ``position_m`` through each waypoint in turn at the speed
+    ||velocity_mps|| and stops at the last one.
+
+    Attributes:
+        position_m: (2,) reference position when flocking starts.
+        velocity_mps: (2,) reference velocity (its norm is the speed along waypoints).
+        waypoints_m: (k, 2) waypoints, k >= 0.
+    """
+
+    position_m: FloatArray
+    velocity_mps: FloatArray
+    waypoints_m: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position_m", frozen_array(self.position_m, shape=(2,)))
+        object.__setattr__(self, "velocity_mps", frozen_array(self.velocity_mps, shape=(2,)))
+        wp = np.asarray(self.waypoints_m, dtype=float).reshape(-1, 2)
+        object.__setattr__(self, "waypoints_m", frozen_array(wp))
+
+    def at(self, t_s: float) -> Reference:
+        """x_r at ``t_s`` seconds after flocking started."""
+        t = max(0.0, float(t_s))
+        if self.waypoints_m.shape[0] == 0:
+            return Reference(self.position_m + t * self.velocity_mps, self.velocity_mps)
+        speed = float(np.linalg.norm(self.velocity_mps))
+        here = self.position_m
+        travel = speed * t
+        for wp in self.waypoints_m:
+            leg = wp - here
+            length = float(np.linalg.norm(leg))
+            if length > 0.0 and travel < length:
+                direction = leg / length
+                return Reference(here + travel * direction, speed * direction)
+            travel -= length
+            here = wp
+        return Reference(here, np.zeros(2))
+
+
+@dataclass(frozen=True, slots=True)
+class Mission:
+    """A complete, validated mission.
+
+    Attributes:
+        settings: The [mission] table.
+        flock: Controller model, limits and radii (dim 2, T_s = control period).
+        admm: Consensus-ADMM settings.
+        limits: Per-vehicle setpoint limits of the safety choke point.
+        reference: The reference plan of the flock.
+        obstacles: Obstacles at the start of flocking.
+        fence: Geofence, or None.
+        interlocks: Thresholds and actions of the safety monitors.
+        vehicles: The vehicles, in order (index = controller index).
+        sequence: What to do, in order.
+        signing_key: 32-byte MAVLink 2 signing key, or None.
+        source: The file it came from.
+    """
+
+    settings: MissionSettings
+    flock: FlockParams
+    admm: AdmmParams
+    limits: VehicleLimits
+    reference: ReferencePlan
+    obstacles: tuple[Obstacle, ...]
+    fence: Geofence | None
+    interlocks: InterlockConfig
+    vehicles: tuple[VehicleSpec, ...]
+    sequence: tuple[Step, ...]
+    signing_key: bytes | None = field(default=None, repr=False)
+    source: str = "<mission>"
+
+    @property
+    def takeoff_altitude_m(self) -> float:
+        """Altitude of the (first) takeoff step; 1 m if there is none."""
+        for step in self.sequence:
+            if step.action == "takeoff" and step.altitude_m is not None:
+                return step.altitude_m
+        return 1.0
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Load and validate a mission TOML file.
+
+    Raises:
+        ConfigError: The file, with the dotted key of the first offending value.
+    """
+    return mission_from_mapping(read_toml(path), str(path))
+
+
+def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
+    """Validate a parsed mission (a TOML document as a mapping)."""
+    p = TomlParser(source)
+    root = p.table(dict(data), "")
+    p.no_unknown(root, _TOP, "")
+    settings = _settings(p, root.get("mission", {}))
+    flock = parse_flock_params(p, root.get("flock", {}))
+    if flock.dim != 2:
+        raise p.fail("flock.dim", f"must be 2 (flocking in the horizontal plane), got {flock.dim}")
+    admm = parse_admm_params(p, root.get("admm", {}))
+    limits = _limits(p, root.get("limits", {}), flock)
+    reference = _reference(p, root.get("reference", {}))
+    obstacles = _obstacles(p, root.get("obstacles", []), flock)
+    interlocks = _interlocks(p, root.get("interlocks", {}))
+    vehicles = _vehicle_specs(p, root.get("vehicles"), flock)
+    fence = _fence(p, root["geofence"]) if "geofence" in root else None
+    sequence = _sequence(p, root.get("sequence"))
+    if fence is not None:
+        _check_fence(p, fence, vehicles, sequence)
+    signing = _signing(p, root["signing"], source) if "signing" in root else None
+    return Mission(
+        settings=settings,
+        flock=flock,
+        admm=admm,
+        limits=limits,
+        reference=reference,
+        obstacles=obstacles,
+        fence=fence,
+        interlocks=interlocks,
+        vehicles=vehicles,
+        sequence=sequence,
+        signing_key=signing,
+        source=source,
+    )
+
+
+# --------------------------------------------------------------------------- tables
+
+_SETTINGS_RULES = {
+    "name": (lambda v: bool(_ID_PATTERN.match(v)), "must be 1-32 of A-Z a-z 0-9 _ . -"),
+    "pose_source": (lambda v: v in POSE_SOURCES, f"must be one of {', '.join(POSE_SOURCES)}"),
+    "setpoint_rate_hz": (lambda v: 10.0 <= v <= 200.0, "must be in [10, 200] Hz"),
+    "connect_timeout_s": (lambda v: v > 0.0, "must be > 0"),
+    "ready_timeout_s": (lambda v: v > 0.0, "must be > 0"),
+    "command_timeout_s": (lambda v: v > 0.0, "must be > 0"),
+    "altitude_gain": (lambda v: v > 0.0, "must be > 0"),
+    "takeoff_tolerance_m": (lambda v: v > 0.0, "must be > 0"),
+}
+
+
+def _settings(p: TomlParser, raw: object) -> MissionSettings:
+    return MissionSettings(**dataclass_values(p, raw, MissionSettings, "mission", _SETTINGS_RULES))
+
+
+def _limits(p: TomlParser, raw: object, flock: FlockParams) -> VehicleLimits:
+    table = p.table(raw, "limits")
+    keys = ("max_climb_mps", "max_descent_mps", "max_vertical_accel_mps2")
+    p.no_unknown(table, keys, "limits")
+    values: dict[str, float] = {}
+    for key in keys:
+        if key in table:
+            value = p.number(table[key], f"limits.{key}")
+            if value <= 0.0:
+                raise p.fail(f"limits.{key}", f"must be > 0, got {value:g}")
+            values[key] = value
+    return VehicleLimits(
+        max_speed_mps=flock.max_speed_mps, max_accel_mps2=flock.max_accel_mps2, **values
+    )
+
+
+def _reference(p: TomlParser, raw: object) -> ReferencePlan:
+    table = p.table(raw, "reference")
+    p.no_unknown(table, _REFERENCE_KEYS, "reference")
+    position = p.vector(p.required(table, "position_m", "reference"), 2, "reference.position_m")
+    velocity = p.vector(p.required(table, "velocity_mps", "reference"), 2, "reference.velocity_mps")
+    waypoints = np.zeros((0, 2))
+    if "waypoints_m" in table:
+        waypoints = p.matrix(table["waypoints_m"], 2, "reference.waypoints_m")
+        if float(np.linalg.norm(velocity)) <= 0.0:
+            raise p.fail(
+                "reference.velocity_mps", "must be non-zero with waypoints (its norm is the speed)"
+            )
+    return ReferencePlan(position, velocity, waypoints)
+
+
+def _obstacles(p: TomlParser, raw: object, flock: FlockParams) -> tuple[Obstacle, ...]:
+    if not isinstance(raw, list):
+        raise p.fail("obstacles", f"must be an array of tables ([[obstacles]]), got {kind_of(raw)}")
+    out = []
+    for i, item in enumerate(raw):
+        key = f"obstacles[{i}]"
+        table = p.table(item, key)
+        p.no_unknown(table, ("position_m", "velocity_mps", "radius_m"), key)
+        position = p.vector(p.required(table, "position_m", key), 2, f"{key}.position_m")
+        velocity = (
+            p.vector(table["velocity_mps"], 2, f"{key}.velocity_mps")
+            if "velocity_mps" in table
+            else np.zeros(2)
+        )
+        radius = p.number(table.get("radius_m", flock.r_obs_m), f"{key}.radius_m")
+        if radius <= 0.0:
+            raise p.fail(f"{key}.radius_m", f"must be > 0, got {radius:g}")
+        out.append(Obstacle(position, velocity, radius))
+    return tuple(out)
+
+
+def _interlocks(p: TomlParser, raw: object) -> InterlockConfig:
+    table = dict(p.table(raw, "interlocks"))
+    actions_raw = table.pop("actions", None)
+    values = dataclass_values(
+        p,
+        {k: v for k, v in table.items() if k != "actions"},
+        _InterlockNumbers,
+        "interlocks",
+        {},
+    )
+    kwargs: dict[str, Any] = dict(values)
+    if actions_raw is not None:
+        actions_table = p.table(actions_raw, "interlocks.actions")
+        p.no_unknown(actions_table, tuple(KINDS), "interlocks.actions")
+        names = tuple(a.name.lower() for a in Action)
+        actions = dict(InterlockConfig().actions)
+        for kind, name in actions_table.items():
+            value = p.string(name, f"interlocks.actions.{kind}")
+            if value not in names:
+                raise p.fail(f"interlocks.actions.{kind}", f"must be one of {', '.join(names)}")
+            actions[kind] = Action[value.upper()]
+        kwargs["actions"] = actions
+    try:
+        return InterlockConfig(**kwargs)
+    except ValueError as e:
+        raise p.fail("interlocks", str(e)) from e
+
+
+def _interlock_number_fields() -> type[Any]:
+    """A dataclass with InterlockConfig's numeric fields, for the typed parser."""
+    fields = [
+        (f.name, f.type, dataclasses.field(default=f.default))
+        for f in dataclasses.fields(InterlockConfig)
+        if f.name != "actions"
+    ]
+    return dataclasses.make_dataclass("_InterlockNumbers", fields, frozen=True)
+
+
+_InterlockNumbers = _interlock_number_fields()
+
+
+def _vehicle_specs(p: TomlParser, raw: object, flock: FlockParams) -> tuple[VehicleSpec, ...]:
+    if raw is None:
+        raise p.fail("vehicles", "missing: list the vehicles as [[vehicles]] tables")
+    if not isinstance(raw, list) or not raw:
+        raise p.fail("vehicles", "must be a non-empty array of tables ([[vehicles]])")
+    out: list[VehicleSpec] = []
+    for i, item in enumerate(raw):
+        key = f"vehicles[{i}]"
+        table = p.table(item, key)
+        p.no_unknown(table, _VEHICLE_KEYS, key)
+        vid = p.string(p.required(table, "id", key), f"{key}.id")
+        if not _ID_PATTERN.match(vid):
+            raise p.fail(f"{key}.id", f"must be 1-32 of A-Z a-z 0-9 _ . -, got {vid!r}")
+        address = p.string(p.required(table, "address", key), f"{key}.address")
+        if not address.strip():
+            raise p.fail(f"{key}.address", "must not be empty")
+        sysid = p.integer(p.required(table, "sysid", key), f"{key}.sysid")
+        if not 1 <= sysid <= 254:
+            raise p.fail(f"{key}.sysid", f"must be in 1..254, got {sysid}")
+        start = p.vector(p.required(table, "start_m", key), 2, f"{key}.start_m")
+        bridge = p.string(table.get("bridge", "mavlink"), f"{key}.bridge")
+        if bridge not in BRIDGES:
+            raise p.fail(f"{key}.bridge", f"must be one of {', '.join(BRIDGES)}")
+        autopilot = p.string(table.get("autopilot", "ardupilot"), f"{key}.autopilot")
+        if autopilot not in AUTOPILOTS:
+            raise p.fail(f"{key}.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
+        for j, other in enumerate(out):
+            if other.vehicle_id == vid:
+                raise p.fail(f"{key}.id", f"{vid!r} is also vehicles[{j}].id")
+            if other.address == address:
+                raise p.fail(f"{key}.address", f"{address!r} is also vehicles[{j}].address")
+            if other.sysid == sysid and other.address.split(":")[-1] == address.split(":")[-1]:
+                raise p.fail(f"{key}.sysid", f"{sysid} is also vehicles[{j}].sysid")
+            gap = float(np.linalg.norm(other.start_enu_m - start))
+            if gap < flock.r_sep_m:
+                raise p.fail(
+                    f"{key}.start_m",
+                    f"{gap:.3g} m from vehicles[{j}] ({other.vehicle_id}), closer than "
+                    f"flock.r_sep_m = {flock.r_sep_m:g} m",
+                )
+        out.append(VehicleSpec(vid, address, sysid, start, bridge, autopilot))
+    return tuple(out)
+
+
+def _fence(p: TomlParser, raw: object) -> Geofence:
+    table = p.table(raw, "geofence")
+    p.no_unknown(table, _FENCE_KEYS, "geofence")
+    lo = p.number(p.required(table, "altitude_min_m", "geofence"), "geofence.altitude_min_m")
+    hi = p.number(p.required(table, "altitude_max_m", "geofence"), "geofence.altitude_max_m")
+    has_box = "min_m" in table or "max_m" in table
+    if has_box == ("polygon_m" in table):
+        raise p.fail("geofence", "give either min_m and max_m (a box) or polygon_m")
+    try:
+        if has_box:
+            mn = p.vector(p.required(table, "min_m", "geofence"), 2, "geofence.min_m")
+            mx = p.vector(p.required(table, "max_m", "geofence"), 2, "geofence.max_m")
+            if np.any(mx <= mn):
+                raise p.fail("geofence.max_m", "must exceed geofence.min_m in x and y")
+            return Geofence.box(mn, mx, lo, hi)
+        poly = p.matrix(table["polygon_m"], 2, "geofence.polygon_m")
+        return Geofence(poly, lo, hi)
+    except ValueError as e:
+        raise p.fail("geofence", str(e)) from e
+
+
+def _sequence(p: TomlParser, raw: object) -> tuple[Step, ...]:
+    if raw is None:
+        return (
+            Step("connect"),
+            Step("prearm"),
+            Step("arm"),
+            Step("takeoff", altitude_m=1.5),
+            Step("flock", duration_s=30.0),
+            Step("land"),
+        )
+    if not isinstance(raw, list) or not raw:
+        raise p.fail("sequence", "must be a non-empty array of tables ([[sequence]])")
+    out: list[Step] = []
+    for i, item in enumerate(raw):
+        key = f"sequence[{i}]"
+        table = p.table(item, key)
+        p.no_unknown(table, _STEP_KEYS, key)
+        action = p.string(p.required(table, "action", key), f"{key}.action")
+        if action not in ACTIONS:
+            raise p.fail(f"{key}.action", f"must be one of {', '.join(ACTIONS)}, got {action!r}")
+        altitude = duration = None
+        if action == "takeoff":
+            altitude = p.number(p.required(table, "altitude_m", key), f"{key}.altitude_m")
+            if altitude <= 0.0:
+                raise p.fail(f"{key}.altitude_m", f"must be > 0, got {altitude:g}")
+        elif "altitude_m" in table:
+            raise p.fail(f"{key}.altitude_m", "only for action = takeoff")
+        if action == "flock":
+            duration = p.number(p.required(table, "duration_s", key), f"{key}.duration_s")
+            if duration <= 0.0:
+                raise p.fail(f"{key}.duration_s", f"must be > 0, got {duration:g}")
+        elif "duration_s" in table:
+            raise p.fail(f"{key}.duration_s", "only for action = flock")
+        out.append(Step(action, altitude, duration))
+    order = [s.action for s in out]
+    if order[0] != "connect":
+        raise p.fail("sequence[0].action", "the sequence must start with connect")
+    for before, after in (("arm", "takeoff"), ("takeoff", "flock")):
+        if after in order and (before not in order or order.index(before) > order.index(after)):
+            raise p.fail(f"sequence[{order.index(after)}].action", f"{after} needs {before} first")
+    return tuple(out)
+
+
+def _check_fence(
+    p: TomlParser, fence: Geofence, vehicles: tuple[VehicleSpec, ...], sequence: tuple[Step, ...]
+) -> None:
+    for i, v in enumerate(vehicles):
+        if not _inside_xy(fence, v.start_enu_m):
+            raise p.fail(
+                f"vehicles[{i}].start_m",
+                f"{v.vehicle_id} starts at ({v.start_enu_m[0]:g}, {v.start_enu_m[1]:g}) m, "
+                "outside the geofence",
+            )
+    for i, step in enumerate(sequence):
+        alt = step.altitude_m
+        if alt is not None and not fence.altitude_min_m < alt < fence.altitude_max_m:
+            raise p.fail(
+                f"sequence[{i}].altitude_m",
+                f"{alt:g} m is outside the fence's altitudes "
+                f"[{fence.altitude_min_m:g}, {fence.altitude_max_m:g}] m",
+            )
+
+
+def _inside_xy(fence: Geofence, xy: FloatArray) -> bool:
+    mid = 0.5 * (fence.altitude_min_m + fence.altitude_max_m)
+    return fence.contains(np.array([xy[0], xy[1], mid]))
+
+
+def _signing(p: TomlParser, raw: object, source: str) -> bytes:
+    table = p.table(raw, "signing")
+    p.no_unknown(table, _SIGNING_KEYS, "signing")
+    if ("key_hex" in table) == ("key_file" in table):
+        raise p.fail("signing", "give exactly one of key_hex or key_file")
+    if "key_hex" in table:
+        return _key_from_hex(p, p.string(table["key_hex"], "signing.key_hex"), "signing.key_hex")
+    name = p.string(table["key_file"], "signing.key_file")
+    path = Path(name)
+    if not path.is_absolute() and source and not source.startswith("<"):
+        path = Path(source).parent / path
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise p.fail("signing.key_file", f"cannot read {path}: {e.strerror or e}") from e
+    if len(data) == 32:
+        return data
+    return _key_from_hex(p, data.decode("ascii", "replace").strip(), "signing.key_file")
+
+
+def _key_from_hex(p: TomlParser, text: str, key: str) -> bytes:
+    if not re.fullmatch(r"[0-9a-fA-F]{64}", text):
+        raise p.fail(key, "must be 64 hex digits (a 32-byte key)")
+    return bytes.fromhex(text)
+
+
+__all__ = [
+    "ACTIONS",
+    "Mission",
+    "MissionSettings",
+    "ReferencePlan",
+    "Step",
+    "VehicleSpec",
+    "load_mission",
+    "mission_from_mapping",
+]

@@ -1,0 +1,239 @@
+"""Start a mission's simulated MAVLink vehicles as a separate process.
+
+The vehicles run in ``python -m sim.sitl`` (real MAVLink 2 over UDP on 127.0.0.1, like
+an ArduCopter SITL). :class:`SitlProcess` starts it with the mission's vehicles (ports,
+system ids, start positions), waits until it is ready, and offers its fault-injection
+commands (``cut``, ``pose-off``, ``battery``, ``push``, ``garbage``, ``state``) for
+tests and demonstrations.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import re
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+from bridges.mavlink.frames import enu_to_ned
+from groundstation.errors import ConfigError, GroundStationError
+from groundstation.missions import Mission
+
+_ADDRESS = re.compile(r"^udpout:127\.0\.0\.1:(\d+)$")
+
+
+class SitlError(GroundStationError):
+    """The simulated vehicles could not be started or did not answer."""
+
+
+@dataclass(frozen=True, slots=True)
+class SitlLayout:
+    """Where the simulated vehicles of a mission listen.
+
+    Attributes:
+        base_port: UDP port of the first vehicle (the others follow in order).
+        first_sysid: System id of the first vehicle (the others follow in order).
+        positions_ned_m: (n, 2) start positions in the vehicles' NED frame.
+    """
+
+    base_port: int
+    first_sysid: int
+    positions_ned_m: tuple[tuple[float, float], ...]
+
+
+def sitl_layout(mission: Mission) -> SitlLayout:
+    """The layout of simulated vehicles that a mission's addresses describe.
+
+    Raises:
+        ConfigError: A vehicle whose address is not ``udpout:127.0.0.1:PORT`` with
+            consecutive ports and system ids in mission order.
+    """
+    ports, sysids = [], []
+    for i, v in enumerate(mission.vehicles):
+        m = _ADDRESS.match(v.address)
+        if m is None or v.bridge != "mavlink":
+            raise ConfigError(
+                mission.source,
+                f"vehicles[{i}].address",
+                f"simulated vehicles need udpout:127.0.0.1:PORT addresses, got {v.address!r}",
+            )
+        ports.append(int(m.group(1)))
+        sysids.append(v.sysid)
+    for i in range(1, len(ports)):
+        if ports[i] != ports[0] + i:
+            raise ConfigError(
+                mission.source,
+                f"vehicles[{i}].address",
+                "simulated vehicles need consecutive ports",
+            )
+        if sysids[i] != sysids[0] + i:
+            raise ConfigError(
+                mission.source, f"vehicles[{i}].sysid", "simulated vehicles need consecutive sysids"
+            )
+    positions = []
+    for v in mission.vehicles:
+        ned = enu_to_ned([float(v.start_enu_m[0]), float(v.start_enu_m[1]), 0.0])
+        positions.append((float(ned[0]), float(ned[1])))
+    return SitlLayout(ports[0], sysids[0], tuple(positions))
+
+
+class SitlProcess:
+    """The simulated vehicles of a mission, in a child process.
+
+    Use as a context manager; the process is always ended on exit.
+
+    Args:
+        mission: The mission whose vehicles to simulate.
+        extra_args: Further ``sim.sitl`` options (e.g. ``["--ready-after", "1.0"]``).
+        start_timeout_s: How long to wait for the ``ready`` line.
+    """
+
+    def __init__(
+        self,
+        mission: Mission,
+        *,
+        extra_args: Sequence[str] = (),
+        start_timeout_s: float = 20.0,
+    ) -> None:
+        layout = sitl_layout(mission)
+        self.layout = layout
+        positions = ";".join(f"{n:.3f},{e:.3f}" for n, e in layout.positions_ned_m)
+        argv = [
+            sys.executable,
+            "-m",
+            "sim.sitl",
+            "--vehicles",
+            str(len(mission.vehicles)),
+            "--base-port",
+            str(layout.base_port),
+            "--first-sysid",
+            str(layout.first_sysid),
+            "--positions-ned",
+            positions,
+            *extra_args,
+        ]
+        if mission.signing_key is not None and "--signing-key" not in extra_args:
+            argv += ["--signing-key", mission.signing_key.hex()]
+        self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        try:
+            self._proc = subprocess.Popen(
+                argv,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                bufsize=1,
+            )
+        except OSError as e:
+            raise SitlError(f"cannot start the simulated vehicles: {e}") from e
+        self._stderr: list[str] = []
+        threading.Thread(target=self._read_stdout, name="sitl-stdout", daemon=True).start()
+        threading.Thread(target=self._read_stderr, name="sitl-stderr", daemon=True).start()
+        deadline = time.monotonic() + start_timeout_s
+        while True:
+            line = self._next_line(deadline)
+            if line is None:
+                self.close()
+                raise SitlError(
+                    "simulated vehicles did not become ready: " + " | ".join(self._stderr[-5:])
+                )
+            if line.strip() == "ready":
+                break
+
+    def _read_stdout(self) -> None:
+        assert self._proc.stdout is not None
+        for line in self._proc.stdout:
+            self._lines.put(line.rstrip("\n"))
+        self._lines.put(None)
+
+    def _read_stderr(self) -> None:
+        assert self._proc.stderr is not None
+        for line in self._proc.stderr:
+            self._stderr.append(line.rstrip("\n"))
+            del self._stderr[:-50]
+
+    def _next_line(self, deadline_s: float) -> str | None:
+        timeout = deadline_s - time.monotonic()
+        if timeout <= 0.0:
+            return None
+        try:
+            return self._lines.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def command(self, line: str, timeout_s: float = 5.0) -> str:
+        """Send one stdin command and return its ``ok ...`` reply.
+
+        Raises:
+            SitlError: The process answered ``error ...``, ended, or did not answer.
+        """
+        with self._lock:
+            if self._proc.poll() is not None or self._proc.stdin is None:
+                raise SitlError(f"simulated vehicles have exited (code {self._proc.returncode})")
+            try:
+                self._proc.stdin.write(line.strip() + "\n")
+                self._proc.stdin.flush()
+            except OSError as e:
+                raise SitlError(f"cannot write to the simulated vehicles: {e}") from e
+            deadline = time.monotonic() + timeout_s
+            while True:
+                reply = self._next_line(deadline)
+                if reply is None:
+                    raise SitlError(f"no answer to {line!r}")
+                if reply.startswith("error"):
+                    raise SitlError(f"{line!r}: {reply}")
+                if reply.startswith("ok") or reply.startswith("{"):
+                    return reply
+
+    def state(self) -> dict[str, Any]:
+        """Every simulated vehicle's state (the ``state`` command's JSON)."""
+        reply = self.command("state")
+        text = reply[reply.index("{") :] if "{" in reply else reply
+        try:
+            out = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise SitlError(f"state is not JSON: {reply!r}") from e
+        if not isinstance(out, dict):
+            raise SitlError(f"state is not a JSON object: {reply!r}")
+        return out
+
+    def close(self) -> None:
+        """Ask the process to quit, then make sure it has (idempotent)."""
+        if self._proc.poll() is None:
+            try:
+                if self._proc.stdin is not None:
+                    self._proc.stdin.write("quit\n")
+                    self._proc.stdin.flush()
+            except OSError:
+                pass  # already gone
+            try:
+                self._proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait(5.0)
+        for stream in (self._proc.stdin, self._proc.stdout, self._proc.stderr):
+            if stream is not None:
+                with contextlib.suppress(OSError):  # a pipe of a dead process
+                    stream.close()
+
+    def __enter__(self) -> SitlProcess:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+__all__ = ["SitlError", "SitlLayout", "SitlProcess", "sitl_layout"]

@@ -1,0 +1,855 @@
+"""The station: composition root of one flight.
+
+It flies a :class:`~groundstation.missions.Mission` with the vehicles' bridges. The
+thread that calls :meth:`Station.fly` runs the mission sequence and, at every control
+period, one *cycle*:
+
+1. snapshot every bridge's telemetry (the pose table);
+2. run the safety monitors on it and start what they latch (hold, brake, land, kill)
+   on the vehicle's own command thread, so no blocking command stalls the cycle;
+3. while flocking, step DMPC-ADMM over the worker threads for the vehicles under flock
+   control, with every vehicle that is not (lost, landing, braking) as an obstacle;
+4. pass every setpoint through the choke point and hand it to the bridge, which keeps
+   re-sending it at its own rate;
+5. post the cycle to the log thread.
+
+Cycles run on an absolute schedule (t0 + k T_s); how late each one starts, how long
+it takes and the pose-to-setpoint latency of every vehicle are measured and logged.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import enum
+import functools
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bridges.base import (
+    BridgeError,
+    FlightMode,
+    Pose,
+    Setpoint,
+    SetpointKind,
+    Telemetry,
+    VehicleBridge,
+)
+from groundstation.control.graph import edges as graph_edges
+from groundstation.control.model import admm_adjustments
+from groundstation.control.types import ControlStats, FloatArray, Obstacle, Reference, StepRecord
+from groundstation.errors import GroundStationError
+from groundstation.missions import Mission
+from groundstation.runtime.logsink import LogSink
+from groundstation.runtime.workers import (
+    ControllerFactory,
+    FlockStepResult,
+    ThreadedDmpc,
+    WorkerResult,
+    default_controllers,
+)
+from groundstation.safety.choke import choke
+from groundstation.safety.monitors import (
+    Action,
+    ControllerHealth,
+    InterlockEvent,
+    SafetySupervisor,
+    VehicleView,
+)
+
+TOPIC_VEHICLES = "/station/vehicles"
+TOPIC_INTERLOCKS = "/station/interlocks"
+TOPIC_CYCLE = "/station/cycle"
+TOPIC_MISSION = "/station/mission"
+
+
+class MissionAborted(GroundStationError):
+    """The mission could not go on (before takeoff: nothing left the ground)."""
+
+
+class Status(enum.Enum):
+    """Where a vehicle is in the mission, as the station sees it."""
+
+    IDLE = "idle"
+    CONNECTED = "connected"
+    ARMED = "armed"
+    TAKING_OFF = "taking-off"
+    FLOCKING = "flocking"
+    OVERRIDDEN = "overridden"
+    LANDING = "landing"
+    LANDED = "landed"
+    KILLED = "killed"
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleSummary:
+    """How one vehicle's flight ended.
+
+    Attributes:
+        vehicle_id: Its name.
+        status: Final status.
+        took_off: Whether it reached the takeoff altitude.
+        landed: Whether it ended on the ground.
+        armed: Whether it was still armed at the end.
+        action: The latched interlock action at the end (``"NONE"`` = none).
+        setpoints_sent: Setpoints its bridge put on the wire.
+        max_setpoint_gap_s: Longest gap in its setpoint stream while streaming.
+    """
+
+    vehicle_id: str
+    status: str
+    took_off: bool
+    landed: bool
+    armed: bool
+    action: str
+    setpoints_sent: int
+    max_setpoint_gap_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class FlightSummary:
+    """What a flight did, for the operator and for tests.
+
+    Attributes:
+        mission: Mission name.
+        completed: Whether the whole sequence ran (no abort, no stop request).
+        reason: Why it ended early ("" when completed).
+        duration_s: Wall time from the first connect to the end.
+        flock_s: Time spent flocking.
+        cycles: Control cycles run.
+        missed_deadlines: Cycles that ended after the next one was due.
+        lateness_ms: (p50, p99, max) of cycle start lateness.
+        compute_ms: (p50, p99, max) of the DMPC step time.
+        latency_ms: (p50, p99, max) pose-to-setpoint latency over all setpoints.
+        min_separation_m: Smallest horizontal distance between two airborne vehicles.
+        separation_floor_m: r_n − α, the distance the controller guarantees.
+        separation_violations: Cycles with a pair of airborne vehicles below the floor.
+        min_obstacle_distance_m: Smallest distance from a flocking vehicle to a mission
+            obstacle's centre (inf if there are none).
+        vehicles: Per-vehicle summaries.
+        events: Every interlock event.
+        log_path: The flight log, or "".
+        log_error: The log thread's first error, or None.
+    """
+
+    mission: str
+    completed: bool
+    reason: str
+    duration_s: float
+    flock_s: float
+    cycles: int
+    missed_deadlines: int
+    lateness_ms: tuple[float, float, float]
+    compute_ms: tuple[float, float, float]
+    latency_ms: tuple[float, float, float]
+    min_separation_m: float
+    separation_floor_m: float
+    separation_violations: int
+    min_obstacle_distance_m: float
+    vehicles: tuple[VehicleSummary, ...]
+    events: tuple[InterlockEvent, ...]
+    log_path: str
+    log_error: str | None
+
+
+def _percentiles(values: Sequence[float]) -> tuple[float, float, float]:
+    if not values:
+        return (math.nan, math.nan, math.nan)
+    arr = np.asarray(values, dtype=float)
+    return (
+        float(np.percentile(arr, 50)),
+        float(np.percentile(arr, 99)),
+        float(np.max(arr)),
+    )
+
+
+@dataclass
+class _Vehicle:
+    """The station's book-keeping of one vehicle (owned by the station thread)."""
+
+    index: int
+    vid: str
+    bridge: VehicleBridge
+    commands: concurrent.futures.ThreadPoolExecutor
+    status: Status = Status.IDLE
+    took_off: bool = False
+    handled: Action = Action.NONE
+    last_result_s: float | None = None
+    error: str | None = None
+    fallback_streak: int = 0
+    last_input: FloatArray = field(default_factory=lambda: np.zeros(2))
+    last_pose: Pose | None = None
+
+
+class Station:
+    """Flies one mission.
+
+    Args:
+        mission: The validated mission.
+        bridges: Vehicle id → its bridge (one per mission vehicle, not yet connected).
+        log: Where the flight is logged, or None.
+        clock: Station monotonic clock (must match the bridges' clock).
+        controllers: Builds the local controllers (tests inject faulty ones).
+        progress: Receives one human-readable line at a time.
+        stop: Set it (from a signal handler, say) to land everything and end.
+        progress_interval_s: Time between progress lines while flying.
+    """
+
+    def __init__(
+        self,
+        mission: Mission,
+        bridges: Mapping[str, VehicleBridge],
+        *,
+        log: LogSink | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        controllers: ControllerFactory = default_controllers,
+        progress: Callable[[str], None] | None = None,
+        stop: threading.Event | None = None,
+        progress_interval_s: float = 2.0,
+    ) -> None:
+        missing = [v.vehicle_id for v in mission.vehicles if v.vehicle_id not in bridges]
+        if missing:
+            raise ValueError(f"no bridge for {', '.join(missing)}")
+        self.mission = mission
+        self._log = log
+        self._clock = clock
+        self._controllers = controllers
+        self._progress = progress or (lambda line: None)
+        self.stop_requested = stop or threading.Event()
+        self._progress_s = progress_interval_s
+        self._vehicles = [
+            _Vehicle(
+                i,
+                spec.vehicle_id,
+                bridges[spec.vehicle_id],
+                concurrent.futures.ThreadPoolExecutor(
+                    1, thread_name_prefix=f"cmd-{spec.vehicle_id}"
+                ),
+            )
+            for i, spec in enumerate(mission.vehicles)
+        ]
+        self._by_id = {v.vid: v for v in self._vehicles}
+        self.supervisor = SafetySupervisor(
+            mission.interlocks, mission.fence, [v.vid for v in self._vehicles]
+        )
+        _, alpha = admm_adjustments(mission.flock, mission.admm)
+        self.separation_floor_m = mission.flock.r_sep_m - float(alpha)
+        self._dmpc: ThreadedDmpc | None = None
+        self._t0 = clock()
+        self._cycle_k = 0
+        self._lateness: list[float] = []
+        self._compute: list[float] = []
+        self._latency: list[float] = []
+        self._missed = 0
+        self._min_sep = math.inf
+        self._violations = 0
+        self._min_obs = math.inf
+        self._flock_s = 0.0
+        self._last_progress = -math.inf
+        self._command_errors: list[tuple[str, str]] = []
+        self._errors_lock = threading.Lock()
+        self._operator: list[Callable[[], None]] = []
+        self._flock_start: float | None = None
+        self._last_step: FlockStepResult | None = None
+        self._operator_lock = threading.Lock()
+
+    # ------------------------------------------------------------------ public
+
+    def fly(self) -> FlightSummary:
+        """Run the mission sequence; always ends with every airborne vehicle landing."""
+        completed, reason = False, ""
+        try:
+            for step in self.mission.sequence:
+                if self.stop_requested.is_set():
+                    reason = "stop requested"
+                    break
+                self._mission_event(f"step {step.action}")
+                if step.action == "connect":
+                    self._connect()
+                elif step.action == "prearm":
+                    self._prearm()
+                elif step.action == "arm":
+                    self._arm()
+                elif step.action == "takeoff":
+                    self._takeoff(step.altitude_m or self.mission.takeoff_altitude_m)
+                elif step.action == "flock":
+                    self._flock(step.duration_s or 0.0)
+                elif step.action == "land":
+                    self._land_all("mission")
+            else:
+                completed = not self.stop_requested.is_set()
+                if not completed:
+                    reason = "stop requested"
+        except MissionAborted as e:
+            reason = str(e)
+            self._progress(f"mission aborted: {reason}")
+        finally:
+            try:
+                if any(self._airborne(v) or v.status == Status.ARMED for v in self._vehicles):
+                    self._land_all(reason or "end of mission")
+            finally:
+                summary = self._summary(completed, reason)
+                self._shutdown()
+        return summary
+
+    def request_estop(self, vehicle_id: str | None = None) -> None:
+        """Land one vehicle or all (any thread); takes effect at the next cycle."""
+        with self._operator_lock:
+            self._operator.append(
+                lambda: self._apply(self.supervisor.estop(self._clock(), vehicle_id))
+            )
+
+    # ------------------------------------------------------------------ phases
+
+    def _parallel(
+        self, name: str, action: Callable[[_Vehicle], None], vehicles: Sequence[_Vehicle]
+    ) -> list[tuple[_Vehicle, Exception]]:
+        failures: list[tuple[_Vehicle, Exception]] = []
+        futures = {v.commands.submit(action, v): v for v in vehicles}
+        for fut, v in futures.items():
+            try:
+                fut.result()
+            except Exception as e:  # collected and reported with the vehicle's name
+                failures.append((v, e))
+                self._progress(f"{v.vid}: {name} failed: {e}")
+        return failures
+
+    def _connect(self) -> None:
+        timeout = self.mission.settings.connect_timeout_s
+        failures = self._parallel("connect", lambda v: v.bridge.connect(timeout), self._vehicles)
+        if failures:
+            raise MissionAborted(
+                "could not connect to " + ", ".join(f"{v.vid} ({e})" for v, e in failures)
+            )
+        for v in self._vehicles:
+            v.status = Status.CONNECTED
+        self._progress(f"connected to {len(self._vehicles)} vehicles")
+
+    def _prearm(self) -> None:
+        timeout = self.mission.settings.ready_timeout_s
+        failures = self._parallel(
+            "wait ready", lambda v: v.bridge.wait_ready(timeout), self._vehicles
+        )
+        if failures:
+            raise MissionAborted("not ready: " + ", ".join(f"{v.vid} ({e})" for v, e in failures))
+        now = self._clock()
+        problems = self.supervisor.prearm(now, self._views(now))
+        if problems:
+            raise MissionAborted("pre-arm checks failed: " + "; ".join(problems))
+        self._progress("pre-arm checks passed")
+
+    def _arm(self) -> None:
+        timeout = self.mission.settings.command_timeout_s
+
+        def arm(v: _Vehicle) -> None:
+            v.bridge.set_mode(FlightMode.GUIDED, timeout)
+            v.bridge.arm(timeout)
+
+        failures = self._parallel("arm", arm, self._vehicles)
+        for v in self._vehicles:
+            if all(v is not f[0] for f in failures):
+                v.status = Status.ARMED
+        if failures:
+            raise MissionAborted(
+                "arming failed: " + ", ".join(f"{v.vid} ({e})" for v, e in failures)
+            )
+        self._progress(f"armed {len(self._vehicles)} vehicles in GUIDED")
+
+    def _takeoff(self, altitude_m: float) -> None:
+        timeout = self.mission.settings.command_timeout_s
+        ready = [v for v in self._vehicles if v.status == Status.ARMED]
+        failures = self._parallel("takeoff", lambda v: v.bridge.takeoff(altitude_m, timeout), ready)
+        for v in ready:
+            if all(v is not f[0] for f in failures):
+                v.status = Status.TAKING_OFF
+        if failures:
+            raise MissionAborted(
+                "takeoff refused: " + ", ".join(f"{v.vid} ({e})" for v, e in failures)
+            )
+        climb = self.mission.limits.max_climb_mps
+        limit = self._clock() + altitude_m / min(climb, 1.0) + 15.0
+        tol = self.mission.settings.takeoff_tolerance_m
+
+        def up() -> bool:
+            done = True
+            for v in self._vehicles:
+                if v.status != Status.TAKING_OFF:
+                    continue
+                pose = v.bridge.telemetry().pose
+                if pose is not None and abs(pose.position_enu_m[2] - altitude_m) <= tol:
+                    v.status = Status.FLOCKING
+                    v.took_off = True
+                    v.bridge.send_setpoint(self._hover(v, pose))
+                else:
+                    done = False
+            return done
+
+        self._run_cycles(until=lambda now: up() or now > limit, control=False)
+        slow = [v.vid for v in self._vehicles if v.status == Status.TAKING_OFF]
+        if slow:
+            raise MissionAborted(f"{', '.join(slow)} did not reach {altitude_m:g} m in time")
+        self._progress(f"all {len(self._vehicles)} vehicles at {altitude_m:g} m")
+
+    def _flock(self, duration_s: float) -> None:
+        flock = self.mission.flock
+        self._dmpc = ThreadedDmpc(
+            flock,
+            self.mission.admm,
+            len(self._vehicles),
+            clock=self._clock,
+            controllers=self._controllers,
+        )
+        self._flock_start = self._clock()
+        end = self._flock_start + duration_s
+        self._run_cycles(until=lambda now: now >= end, control=True)
+        self._flock_s = self._flock_time(self._clock())
+        for v in self._vehicles:
+            pose = v.bridge.telemetry().pose
+            if v.status == Status.FLOCKING and pose is not None:
+                v.bridge.send_setpoint(self._hover(v, pose))
+
+    def _land_all(self, why: str) -> None:
+        timeout = self.mission.settings.command_timeout_s
+        for v in self._vehicles:
+            if v.status in (Status.LANDED, Status.KILLED, Status.IDLE, Status.CONNECTED):
+                continue
+            if v.status != Status.LANDING:
+                v.status = Status.LANDING
+                self._submit(v, "land", v.bridge.land, timeout)
+        self._progress(f"landing all vehicles ({why})")
+        alt = self.mission.takeoff_altitude_m
+        limit = self._clock() + alt / max(self.mission.limits.max_descent_mps, 0.1) + 20.0
+        self._run_cycles(
+            until=lambda now: self._all_down() or now > limit, control=False, stoppable=False
+        )
+
+    # ------------------------------------------------------------------ the cycle
+
+    def _run_cycles(
+        self, until: Callable[[float], bool], *, control: bool, stoppable: bool = True
+    ) -> None:
+        period = self.mission.flock.sample_time_s
+        next_s = self._clock()
+        while True:
+            now = self._clock()
+            if stoppable and self.stop_requested.is_set():
+                return
+            if until(now):
+                return
+            lateness = now - next_s
+            self._lateness.append(1e3 * max(lateness, 0.0))
+            deadline = next_s + period
+            self._cycle(now, deadline, control)
+            end = self._clock()
+            if end > deadline:
+                self._missed += 1
+                next_s = end if end - deadline > period else deadline
+            else:
+                next_s = deadline
+            wait = next_s - self._clock()
+            if wait > 0.0:
+                if stoppable:
+                    self.stop_requested.wait(wait)  # returns early on a stop request
+                else:
+                    time.sleep(wait)  # landing: keep the schedule, ignore stop requests
+
+    def _views(self, now: float) -> dict[str, VehicleView]:
+        views: dict[str, VehicleView] = {}
+        for v in self._vehicles:
+            tel = v.bridge.telemetry()
+            if tel.pose is not None:
+                v.last_pose = tel.pose
+            flying = v.status in (Status.FLOCKING, Status.OVERRIDDEN) and v.took_off
+            views[v.vid] = VehicleView(
+                tel, ControllerHealth(v.last_result_s, v.error, v.fallback_streak), flying
+            )
+        return views
+
+    def _cycle(self, now: float, deadline: float, control: bool) -> None:
+        with self._operator_lock:
+            pending, self._operator = self._operator, []
+        for action in pending:
+            action()
+        views = self._views(now)
+        self._apply(self.supervisor.evaluate(now, views))
+        self._update_landed(views)
+        self._measure(views)
+        if control and self._dmpc is not None:
+            self._control(now, deadline, views)
+        else:
+            self._hold_overridden(views)
+        self._log_cycle(now, views, control)
+        if now - self._last_progress >= self._progress_s:
+            self._last_progress = now
+            self._progress(self._progress_line(now, views))
+
+    def _apply(self, events: Sequence[InterlockEvent]) -> None:
+        for ev in events:
+            self._progress(
+                f"interlock {ev.kind} {ev.vehicle_id or 'all'}: {ev.action.name} ({ev.detail})"
+            )
+            if self._log is not None:
+                self._log.event(
+                    TOPIC_INTERLOCKS,
+                    {
+                        "vehicle": ev.vehicle_id,
+                        "kind": ev.kind,
+                        "action": ev.action.name,
+                        "detail": ev.detail,
+                    },
+                    max(ev.time_s - self._t0, 0.0),
+                )
+        timeout = self.mission.settings.command_timeout_s
+        for v in self._vehicles:
+            action = self.supervisor.action(v.vid)
+            if action <= v.handled:
+                continue
+            v.handled = action
+            if v.status in (Status.LANDED, Status.KILLED, Status.IDLE, Status.CONNECTED):
+                if action == Action.KILL and v.status != Status.KILLED:
+                    self._submit(v, "kill", v.bridge.kill, timeout)
+                continue
+            if action == Action.KILL:
+                v.status = Status.KILLED
+                self._submit(v, "kill", v.bridge.kill, timeout)
+            elif action == Action.LAND:
+                v.status = Status.LANDING
+                self._submit(v, "land", v.bridge.land, timeout)
+            elif action == Action.HOLD:
+                v.status = Status.OVERRIDDEN
+                self._submit(v, "hold", self._hold_mode, v, timeout)
+            elif action == Action.BRAKE:
+                v.status = Status.OVERRIDDEN
+
+    def _submit(self, v: _Vehicle, name: str, fn: Callable[..., None], *args: object) -> None:
+        """Run a blocking command on the vehicle's own command thread."""
+        v.commands.submit(self._command, v, name, functools.partial(fn, *args))
+
+    def _hold_mode(self, v: _Vehicle, timeout: float) -> None:
+        v.bridge.stop_setpoints()
+        v.bridge.set_mode(FlightMode.HOLD, timeout)
+
+    def _command(self, v: _Vehicle, name: str, action: Callable[[], None]) -> None:
+        try:
+            action()
+        except BridgeError as e:
+            with self._errors_lock:
+                self._command_errors.append((v.vid, f"{name}: {e}"))
+            self._progress(f"{v.vid}: {name} failed: {e}")
+
+    def _update_landed(self, views: Mapping[str, VehicleView]) -> None:
+        for v in self._vehicles:
+            tel = views[v.vid].telemetry
+            if v.status in (Status.LANDING, Status.KILLED) and tel.landed and not tel.armed:
+                v.status = Status.LANDED if v.status == Status.LANDING else Status.KILLED
+
+    def _all_down(self) -> bool:
+        for v in self._vehicles:
+            tel = v.bridge.telemetry()
+            if v.status in (Status.IDLE, Status.CONNECTED):
+                continue
+            if tel.armed or not tel.landed:
+                if self.supervisor.lost(v.vid):
+                    continue  # cannot know; its own failsafe lands it
+                return False
+        return True
+
+    def _airborne(self, v: _Vehicle) -> bool:
+        return v.status in (Status.TAKING_OFF, Status.FLOCKING, Status.OVERRIDDEN, Status.LANDING)
+
+    # ------------------------------------------------------------------ control
+
+    def _flock_time(self, now: float) -> float:
+        return 0.0 if self._flock_start is None else now - self._flock_start
+
+    def _reference(self, now: float) -> Reference:
+        return self.mission.reference.at(self._flock_time(now))
+
+    def _mission_obstacles(self, now: float) -> tuple[Obstacle, ...]:
+        dt = self._flock_time(now)
+        return tuple(o.at(dt) for o in self.mission.obstacles)
+
+    def _control(self, now: float, deadline: float, views: Mapping[str, VehicleView]) -> None:
+        assert self._dmpc is not None
+        flock = self.mission.flock
+        pose_timeout = self.mission.interlocks.pose_timeout_s
+        states: dict[int, FloatArray] = {}
+        obstacles = list(self._mission_obstacles(now))
+        poses: dict[int, Pose] = {}
+        for v in self._vehicles:
+            pose = views[v.vid].telemetry.pose
+            under_control = (
+                v.status == Status.FLOCKING
+                and self.supervisor.action(v.vid) == Action.NONE
+                and pose is not None
+                and now - pose.time_s <= pose_timeout
+            )
+            if under_control and pose is not None:
+                states[v.index] = np.concatenate(
+                    [pose.position_enu_m[:2], pose.velocity_enu_mps[:2]]
+                )
+                poses[v.index] = pose
+            elif self._airborne(v) and v.last_pose is not None:
+                # Not under flock control but in the air: an obstacle for the others.
+                lost = self.supervisor.lost(v.vid)
+                vel = np.zeros(2) if lost else v.last_pose.velocity_enu_mps[:2]
+                obstacles.append(Obstacle(v.last_pose.position_enu_m[:2], vel, flock.r_sep_m))
+        self._hold_overridden(views)
+        if not states:
+            return
+
+        def send(msg: WorkerResult) -> None:
+            v = self._vehicles[msg.sender]
+            if msg.result is None:
+                v.error = msg.error
+                return
+            v.last_result_s = self._clock()
+            v.fallback_streak = v.fallback_streak + 1 if msg.result.fallback else 0
+            v.last_input = np.asarray(msg.result.input_mps2)
+            pose = poses[msg.sender]
+            sp = self._flock_setpoint(v, pose, v.last_input)
+            self._send(v, sp, pose)
+
+        result = self._dmpc.step(
+            states,
+            self._reference(now),
+            obstacles,
+            deadline - 0.2 * flock.sample_time_s,
+            on_result=send,
+        )
+        self._compute.append(result.compute_ms)
+        self._last_step = result
+
+    def _hold_overridden(self, views: Mapping[str, VehicleView]) -> None:
+        for v in self._vehicles:
+            if v.status == Status.OVERRIDDEN and self.supervisor.action(v.vid) == Action.BRAKE:
+                pose = views[v.vid].telemetry.pose
+                if pose is not None:
+                    self._send(v, self._hover(v, pose), None)
+
+    def _vertical_velocity(self, pose: Pose) -> float:
+        err = self.mission.takeoff_altitude_m - float(pose.position_enu_m[2])
+        return self.mission.settings.altitude_gain * err
+
+    def _flock_setpoint(self, v: _Vehicle, pose: Pose, u: FloatArray) -> Setpoint:
+        ts = self.mission.flock.sample_time_s
+        vxy = pose.velocity_enu_mps[:2] + ts * u  # the planned velocity one step ahead (3)
+        vel = np.array([vxy[0], vxy[1], self._vertical_velocity(pose)])
+        acc = np.array([u[0], u[1], 0.0])
+        return Setpoint(SetpointKind.VELOCITY_ACCEL, vel, acc)
+
+    def _hover(self, v: _Vehicle, pose: Pose) -> Setpoint:
+        return Setpoint(
+            SetpointKind.VELOCITY, np.array([0.0, 0.0, self._vertical_velocity(pose)]), np.zeros(3)
+        )
+
+    def _send(self, v: _Vehicle, setpoint: Setpoint, pose: Pose | None) -> None:
+        now = self._clock()
+        checked = choke(setpoint, self.mission.limits)  # the one choke point
+        self._apply(self.supervisor.record_setpoint(now, v.vid, checked))
+        if self.supervisor.action(v.vid) >= Action.LAND and v.status != Status.OVERRIDDEN:
+            return
+        try:
+            v.bridge.send_setpoint(checked.setpoint)
+        except (BridgeError, ValueError) as e:
+            with self._errors_lock:
+                self._command_errors.append((v.vid, f"setpoint: {e}"))
+            return
+        if pose is not None:
+            self._latency.append(1e3 * (self._clock() - pose.time_s))
+
+    # ------------------------------------------------------------------ measuring
+
+    def _measure(self, views: Mapping[str, VehicleView]) -> None:
+        if self._flock_start is None:
+            return
+        pts = []
+        for v in self._vehicles:
+            pose = views[v.vid].telemetry.pose
+            if pose is not None and v.took_off and v.status in (Status.FLOCKING, Status.OVERRIDDEN):
+                pts.append(pose.position_enu_m[:2])
+        if len(pts) >= 2:
+            p = np.array(pts)
+            d = np.linalg.norm(p[:, None] - p[None, :], axis=-1)
+            d[np.diag_indices(len(pts))] = np.inf
+            m = float(d.min())
+            self._min_sep = min(self._min_sep, m)
+            if m < self.separation_floor_m:
+                self._violations += 1
+        if self.mission.obstacles and pts:
+            now = self._clock()
+            for o in self._mission_obstacles(now):
+                dist = np.linalg.norm(np.array(pts) - o.position_m, axis=1)
+                self._min_obs = min(self._min_obs, float(dist.min()))
+
+    def _log_cycle(self, now: float, views: Mapping[str, VehicleView], control: bool) -> None:
+        self._cycle_k += 1
+        if self._log is None:
+            return
+        t = max(now - self._t0, 0.0)
+        vehicles = []
+        for v in self._vehicles:
+            tel = views[v.vid].telemetry
+            vehicles.append(
+                _vehicle_payload(
+                    v.vid, v.status.value, self.supervisor.action(v.vid).name, tel, now
+                )
+            )
+        self._log.event(TOPIC_VEHICLES, {"t": t, "vehicles": vehicles}, t)
+        if not control or self._dmpc is None:
+            return
+        step = self._last_step
+        n = len(self._vehicles)
+        pos = np.full((n, 2), np.nan)
+        vel = np.full((n, 2), np.nan)
+        inputs = np.zeros((n, 2))
+        for v in self._vehicles:
+            pose = views[v.vid].telemetry.pose
+            if pose is not None:
+                pos[v.index] = pose.position_enu_m[:2]
+                vel[v.index] = pose.velocity_enu_mps[:2]
+            inputs[v.index] = v.last_input
+        finite = np.all(np.isfinite(pos), axis=1)
+        idx = np.flatnonzero(finite)
+        e = (
+            tuple(
+                (int(idx[i]), int(idx[j]))
+                for i, j in graph_edges(pos[idx], self.mission.flock.r_comm_m)
+            )
+            if idx.size
+            else ()
+        )
+        stats = ControlStats(
+            iterations=step.iterations if step else 0,
+            residual=float(step.residual) if step else 0.0,
+            converged=bool(step and step.residual <= self.mission.admm.epsilon),
+            compute_ms=float(step.compute_ms) if step else 0.0,
+            solver_ms=float(step.solver_ms) if step else 0.0,
+            fallbacks=int(sum(step.fallback.values())) if step else 0,
+            infeasible=int(step.infeasible) if step else 0,
+        )
+        mask = np.array([bool(step and step.fallback.get(v.index, False)) for v in self._vehicles])
+        record = StepRecord(
+            k=self._cycle_k,
+            t_s=t,
+            position_m=pos,
+            velocity_mps=vel,
+            input_mps2=inputs,
+            reference=self._reference(now),
+            obstacles=self._mission_obstacles(now),
+            edges=e,
+            stats=stats,
+            fallback_mask=mask,
+        )
+        self._log.step(record)
+        self._log.event(
+            TOPIC_CYCLE,
+            {
+                "t": t,
+                "lateness_ms": self._lateness[-1] if self._lateness else 0.0,
+                "compute_ms": stats.compute_ms,
+                "late_workers": list(step.late) if step else [],
+                "errors": {str(k): v for k, v in (step.errors.items() if step else [])},
+            },
+            t,
+        )
+
+    def _mission_event(self, text: str) -> None:
+        if self._log is not None:
+            self._log.event(TOPIC_MISSION, {"text": text}, max(self._clock() - self._t0, 0.0))
+
+    def _progress_line(self, now: float, views: Mapping[str, VehicleView]) -> str:
+        counts: dict[str, int] = {}
+        for v in self._vehicles:
+            counts[v.status.value] = counts.get(v.status.value, 0) + 1
+        status = " ".join(f"{k}={c}" for k, c in sorted(counts.items()))
+        sep = "-" if math.isinf(self._min_sep) else f"{self._min_sep:.2f} m"
+        comp = f"{np.median(self._compute[-20:]):.0f} ms" if self._compute else "-"
+        return (
+            f"t={now - self._t0:6.1f} s  {status}  min sep {sep}  step {comp}  "
+            f"missed {self._missed}"
+        )
+
+    def _summary(self, completed: bool, reason: str) -> FlightSummary:
+        vehicles = []
+        for v in self._vehicles:
+            tel = v.bridge.telemetry()
+            vehicles.append(
+                VehicleSummary(
+                    v.vid,
+                    v.status.value,
+                    v.took_off,
+                    tel.landed,
+                    tel.armed,
+                    self.supervisor.action(v.vid).name,
+                    tel.setpoints_sent,
+                    tel.max_setpoint_gap_s,
+                )
+            )
+        return FlightSummary(
+            mission=self.mission.settings.name,
+            completed=completed,
+            reason=reason,
+            duration_s=self._clock() - self._t0,
+            flock_s=self._flock_s,
+            cycles=self._cycle_k,
+            missed_deadlines=self._missed,
+            lateness_ms=_percentiles(self._lateness),
+            compute_ms=_percentiles(self._compute),
+            latency_ms=_percentiles(self._latency),
+            min_separation_m=self._min_sep,
+            separation_floor_m=self.separation_floor_m,
+            separation_violations=self._violations,
+            min_obstacle_distance_m=self._min_obs,
+            vehicles=tuple(vehicles),
+            events=self.supervisor.events(),
+            log_path=str(self._log.path) if self._log is not None else "",
+            log_error=self._log.error if self._log is not None else None,
+        )
+
+    def _shutdown(self) -> None:
+        if self._dmpc is not None:
+            self._dmpc.close()
+        for v in self._vehicles:
+            v.commands.shutdown(wait=True, cancel_futures=False)
+        for v in self._vehicles:
+            v.bridge.close()
+
+
+def _vehicle_payload(
+    vid: str, status: str, action: str, tel: Telemetry, now: float
+) -> dict[str, object]:
+    pose = tel.pose
+
+    def vec(values: FloatArray | None) -> list[float | None] | None:
+        if values is None:
+            return None
+        return [float(x) if math.isfinite(float(x)) else None for x in values]
+
+    return {
+        "id": vid,
+        "status": status,
+        "action": action,
+        "mode": tel.mode_name,
+        "armed": tel.armed,
+        "landed": tel.landed,
+        "link_ok": tel.link_ok,
+        "battery": tel.battery_fraction,
+        "pose_age_s": (now - pose.time_s) if pose is not None else None,
+        "position": vec(pose.position_enu_m) if pose is not None else None,
+        "velocity": vec(pose.velocity_enu_mps) if pose is not None else None,
+        "setpoints_sent": tel.setpoints_sent,
+    }
+
+
+__all__ = [
+    "FlightSummary",
+    "MissionAborted",
+    "Station",
+    "Status",
+    "VehicleSummary",
+]

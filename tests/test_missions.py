@@ -1,0 +1,158 @@
+"""Mission files: strict loading, refusal of mistakes before anything connects."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.errors import ConfigError
+from groundstation.missions import load_mission, mission_from_mapping
+from groundstation.safety.monitors import Action
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
+
+
+def _example(name: str = "sitl-4.toml") -> dict:
+    return tomllib.loads((ROOT / "examples" / name).read_text())
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
+def test_every_example_mission_loads(path: Path) -> None:
+    m = load_mission(path)
+    assert m.vehicles and m.fence is not None
+    assert m.sequence[0].action == "connect"
+    for v in m.vehicles:
+        assert m.fence.contains(np.array([*v.start_enu_m, 0.0]))
+
+
+def _refused(data: dict, key: str, words: str = "") -> ConfigError:
+    with pytest.raises(ConfigError) as info:
+        mission_from_mapping(data, "mission.toml")
+    err = info.value
+    assert err.path == "mission.toml"
+    assert err.key == key, str(err)
+    assert words in err.reason
+    return err
+
+
+def test_an_unknown_key_is_refused_with_its_dotted_name() -> None:
+    data = _example()
+    data["flock"]["horizn"] = 10
+    _refused(data, "flock.horizn", "unknown key")
+    data = _example()
+    data["vehicles"][2]["adress"] = "x"
+    _refused(data, "vehicles[2].adress", "unknown key")
+    data = _example()
+    data["interlocks"]["actions"] = {"geofence": "explode"}
+    _refused(data, "interlocks.actions.geofence", "one of")
+
+
+def test_a_vehicle_without_an_address_is_refused() -> None:
+    data = _example()
+    del data["vehicles"][1]["address"]
+    _refused(data, "vehicles[1].address", "missing")
+
+
+def test_a_fence_that_does_not_contain_the_start_poses_is_refused() -> None:
+    data = _example()
+    data["geofence"]["min_m"] = [2.0, -8.0]  # v1 stands at x = 0
+    err = _refused(data, "vehicles[0].start_m", "outside the geofence")
+    assert "v1" in str(err)
+
+
+def test_a_takeoff_above_the_fence_is_refused() -> None:
+    data = _example()
+    data["sequence"][3]["altitude_m"] = 8.0
+    _refused(data, "sequence[3].altitude_m", "outside the fence")
+
+
+def test_wrong_types_and_impossible_values_are_refused() -> None:
+    data = _example()
+    data["vehicles"][0]["sysid"] = "one"
+    _refused(data, "vehicles[0].sysid", "integer")
+    data = _example()
+    data["flock"]["r_comm_m"] = 1.0
+    _refused(data, "flock.r_comm_m", "exceed")
+    data = _example()
+    data["vehicles"][1]["start_m"] = [0.5, 0.0]
+    _refused(data, "vehicles[1].start_m", "closer than")
+    data = _example()
+    data["vehicles"][1]["id"] = "v1"
+    _refused(data, "vehicles[1].id", "also")
+    data = _example()
+    data["mission"]["setpoint_rate_hz"] = 2.0
+    _refused(data, "mission.setpoint_rate_hz", "[10, 200]")
+    data = _example()
+    data["flock"]["dim"] = 3
+    _refused(data, "flock.dim", "2")
+
+
+def test_the_sequence_must_make_sense() -> None:
+    data = _example()
+    data["sequence"] = [{"action": "connect"}, {"action": "takeoff", "altitude_m": 2.0}]
+    _refused(data, "sequence[1].action", "needs arm")
+    data = _example()
+    data["sequence"][4]["altitude_m"] = 2.0
+    _refused(data, "sequence[4].altitude_m", "only for action = takeoff")
+    data = _example()
+    data["sequence"][0]["action"] = "fly"
+    _refused(data, "sequence[0].action", "one of")
+
+
+def test_interlock_actions_override_the_defaults() -> None:
+    data = _example()
+    data["interlocks"]["actions"] = {"battery_low": "land", "pose_loss": "brake"}
+    m = mission_from_mapping(data, "m.toml")
+    assert m.interlocks.actions["battery_low"] == Action.LAND
+    assert m.interlocks.actions["pose_loss"] == Action.BRAKE
+    assert m.interlocks.actions["estop"] == Action.LAND  # untouched default
+
+
+def test_signing_key_from_hex_and_from_file(tmp_path: Path) -> None:
+    data = _example()
+    data["signing"] = {"key_hex": "ab" * 32}
+    assert mission_from_mapping(data, "m.toml").signing_key == bytes([0xAB]) * 32
+    data["signing"] = {"key_hex": "abc"}
+    _refused(data, "signing.key_hex", "64 hex")
+    key = tmp_path / "key.bin"
+    key.write_bytes(bytes(range(32)))
+    mission = tmp_path / "m.toml"
+    text = (ROOT / "examples" / "sitl-4.toml").read_text() + '\n[signing]\nkey_file = "key.bin"\n'
+    mission.write_text(text)
+    assert load_mission(mission).signing_key == bytes(range(32))
+    data["signing"] = {"key_file": str(tmp_path / "missing")}
+    _refused(data, "signing.key_file", "cannot read")
+
+
+def test_reference_follows_waypoints_at_the_reference_speed() -> None:
+    data = _example()
+    data["reference"] = {
+        "position_m": [0.0, 0.0],
+        "velocity_mps": [0.5, 0.0],
+        "waypoints_m": [[2.0, 0.0], [2.0, 1.0]],
+    }
+    plan = mission_from_mapping(data, "m.toml").reference
+    r = plan.at(2.0)
+    np.testing.assert_allclose(r.position_m, [1.0, 0.0])
+    np.testing.assert_allclose(r.velocity_mps, [0.5, 0.0])
+    r = plan.at(5.0)  # 2 m along the first leg, then 0.5 m up the second
+    np.testing.assert_allclose(r.position_m, [2.0, 0.5])
+    np.testing.assert_allclose(r.velocity_mps, [0.0, 0.5])
+    r = plan.at(100.0)
+    np.testing.assert_allclose(r.position_m, [2.0, 1.0])
+    np.testing.assert_allclose(r.velocity_mps, [0.0, 0.0])
+
+
+def test_an_unreadable_or_broken_file_names_itself(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_mission(tmp_path / "none.toml")
+    assert info.value.key == "<file>"
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[mission\n")
+    with pytest.raises(ConfigError) as info:
+        load_mission(bad)
+    assert info.value.key == "<toml>" and str(bad) in str(info.value)
