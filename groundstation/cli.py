@@ -1,4 +1,4 @@
-"""Command line: ``groundstation simulate | montecarlo | plot | scenarios``."""
+"""Command line: ``groundstation run | sitl | simulate | montecarlo | plot | scenarios``."""
 
 from __future__ import annotations
 
@@ -26,6 +26,7 @@ from groundstation.errors import GroundStationError
 
 if TYPE_CHECKING:
     from groundstation.control.types import StepRecord
+    from groundstation.runtime.station import FlightSummary
     from sim.runner import RunResult
 
 
@@ -181,6 +182,108 @@ def summary_table(result: RunResult, alpha_m: float) -> Table:
     return table
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from groundstation.log.mcap_log import run_metadata
+    from groundstation.missions import resolve_mission
+    from groundstation.runtime.compose import make_bridges
+    from groundstation.runtime.logsink import LogSink
+    from groundstation.runtime.sitl import SitlProcess
+    from groundstation.runtime.station import Station
+
+    out = _console()
+    mission = resolve_mission(args.mission)
+    for w in paper_warnings(mission.flock, mission.admm):
+        _console(stderr=True).print(f"[yellow]warning:[/yellow] {escape(w)}")
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        out.print(f"signal {signal.Signals(signum).name}: landing every vehicle")
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    sitl = None
+    log = None
+    try:
+        if args.sitl:
+            out.print(f"starting {len(mission.vehicles)} simulated MAVLink vehicles")
+            sitl = SitlProcess(mission, extra_args=args.sitl_arg or ())
+        if args.log is not None:
+            log = LogSink(
+                args.log,
+                run_metadata(
+                    scenario=mission.settings.name,
+                    controller="dmpc",
+                    flock=mission.flock,
+                    n=len(mission.vehicles),
+                    admm=mission.admm,
+                    extra={"kind": "flight", "mission_source": mission.source},
+                ),
+            )
+        station = Station(
+            mission,
+            make_bridges(mission),
+            log=log,
+            progress=lambda line: out.print(escape(line)),
+            stop=stop,
+        )
+        summary = station.fly()
+    finally:
+        if log is not None:
+            log.close()
+        if sitl is not None:
+            sitl.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    out.print(flight_table(summary))
+    if summary.log_path:
+        out.print(f"log: {summary.log_path}")
+    return 0 if summary.completed else 1
+
+
+def flight_table(summary: FlightSummary) -> Table:
+    """The final summary of a flight as a table."""
+    table = Table(
+        title=f"flight {summary.mission}: "
+        + ("completed" if summary.completed else f"ended early ({summary.reason})")
+    )
+    table.add_column("vehicle")
+    for col in ("status", "took off", "landed", "armed", "interlock", "setpoints", "max gap [ms]"):
+        table.add_column(escape(col), justify="right")
+    for v in summary.vehicles:
+        table.add_row(
+            v.vehicle_id,
+            v.status,
+            "yes" if v.took_off else "no",
+            "yes" if v.landed else "no",
+            "yes" if v.armed else "no",
+            v.action,
+            str(v.setpoints_sent),
+            f"{1e3 * v.max_setpoint_gap_s:.0f}",
+        )
+    p50, p99, mx = summary.lateness_ms
+    c50, c99, _ = summary.compute_ms
+    l50, l99, _ = summary.latency_ms
+    table.caption = (
+        f"{summary.cycles} cycles, {summary.missed_deadlines} missed deadlines; "
+        f"lateness p50 {p50:.1f} / p99 {p99:.1f} / max {mx:.1f} ms; "
+        f"DMPC step p50 {c50:.1f} / p99 {c99:.1f} ms; "
+        f"pose→setpoint p50 {l50:.1f} / p99 {l99:.1f} ms; "
+        f"min separation {summary.min_separation_m:.2f} m "
+        f"(floor {summary.separation_floor_m:.2f}), "
+        f"{summary.separation_violations} violations; {len(summary.events)} interlock events"
+    )
+    return table
+
+
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    from sim.sitl import main as sitl_main
+
+    return int(sitl_main(list(args.sitl_args)))
+
+
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
     from groundstation.montecarlo import RunSummary, monte_carlo, paper_cases, write_summary
     from groundstation.plots import plot_monte_carlo
@@ -262,6 +365,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="fly a mission (headless, with progress lines)")
+    p.add_argument(
+        "mission",
+        nargs="?",
+        default="sitl-10",
+        help="mission TOML file or built-in mission name (default: sitl-10)",
+    )
+    p.add_argument(
+        "--sitl", action="store_true", help="start the mission's vehicles as simulated vehicles"
+    )
+    p.add_argument(
+        "--sitl-arg", action="append", default=None, help="pass an option to the simulator"
+    )
+    p.add_argument("--log", type=Path, default=None, help="write the flight as an MCAP file")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("sitl", help="simulated MAVLink vehicles (see 'sitl -- --help')")
+    p.add_argument("sitl_args", nargs=argparse.REMAINDER)
+    p.set_defaults(func=_cmd_sitl)
 
     p = sub.add_parser("simulate", help="run a scenario in the double-integrator simulator")
     p.add_argument("scenario", help="built-in scenario name (see 'scenarios') or a TOML file")

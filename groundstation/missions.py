@@ -35,15 +35,17 @@ import dataclasses
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from bridges.base import FloatArray
-from groundstation.config import TomlParser, dataclass_values, kind_of, read_toml
+from groundstation.config import TomlParser, dataclass_values, kind_of, parse_toml, read_toml
 from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.control.types import Obstacle, Reference, frozen_array
+from groundstation.errors import ConfigError
 from groundstation.safety.choke import VehicleLimits
 from groundstation.safety.fence import Geofence
 from groundstation.safety.monitors import KINDS, Action, InterlockConfig
@@ -230,6 +232,40 @@ def load_mission(path: str | Path) -> Mission:
         ConfigError: The file, with the dotted key of the first offending value.
     """
     return mission_from_mapping(read_toml(path), str(path))
+
+
+def builtin_missions() -> tuple[str, ...]:
+    """Names of the missions shipped in ``groundstation/builtin_missions``, sorted."""
+    folder = resources.files("groundstation").joinpath("builtin_missions")
+    return tuple(
+        sorted(
+            entry.name.removesuffix(".toml")
+            for entry in folder.iterdir()
+            if entry.is_file() and entry.name.endswith(".toml")
+        )
+    )
+
+
+def resolve_mission(name_or_path: str | Path) -> Mission:
+    """A mission file, or a built-in mission by name (see :func:`builtin_missions`).
+
+    Raises:
+        ConfigError: Neither an existing file nor a built-in name.
+    """
+    path = Path(name_or_path)
+    if path.is_file():
+        return load_mission(path)
+    name = str(name_or_path)
+    if name in builtin_missions():
+        entry = resources.files("groundstation").joinpath("builtin_missions", f"{name}.toml")
+        return mission_from_mapping(
+            parse_toml(entry.read_bytes(), f"<builtin:{name}>"), f"<builtin:{name}>"
+        )
+    raise ConfigError(
+        name,
+        "<file>",
+        f"no such file and no built-in mission of that name ({', '.join(builtin_missions())})",
+    )
 
 
 def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
@@ -545,6 +581,8 @@ __all__ = [
     "ReferencePlan",
     "Step",
     "VehicleSpec",
+    "builtin_missions",
     "load_mission",
     "mission_from_mapping",
+    "resolve_mission",
 ]

@@ -43,7 +43,7 @@ from groundstation.control.graph import edges as graph_edges
 from groundstation.control.model import admm_adjustments
 from groundstation.control.types import ControlStats, FloatArray, Obstacle, Reference, StepRecord
 from groundstation.errors import GroundStationError
-from groundstation.missions import Mission
+from groundstation.missions import ACTIONS, Mission
 from groundstation.runtime.logsink import LogSink
 from groundstation.runtime.workers import (
     ControllerFactory,
@@ -178,6 +178,8 @@ class _Vehicle:
     status: Status = Status.IDLE
     took_off: bool = False
     handled: Action = Action.NONE
+    land_sent: bool = False  # a land command was acknowledged
+    land_busy: bool = False  # a land command is in flight
     last_result_s: float | None = None
     error: str | None = None
     fallback_streak: int = 0
@@ -254,6 +256,8 @@ class Station:
         self._errors_lock = threading.Lock()
         self._operator: list[Callable[[], None]] = []
         self._flock_start: float | None = None
+        self.phases = {action: threading.Event() for action in ACTIONS}
+        """Set when the mission step of that name starts (tests and the TUI wait on them)."""
         self._last_step: FlockStepResult | None = None
         self._operator_lock = threading.Lock()
 
@@ -268,6 +272,7 @@ class Station:
                     reason = "stop requested"
                     break
                 self._mission_event(f"step {step.action}")
+                self.phases[step.action].set()
                 if step.action == "connect":
                     self._connect()
                 elif step.action == "prearm":
@@ -413,13 +418,12 @@ class Station:
                 v.bridge.send_setpoint(self._hover(v, pose))
 
     def _land_all(self, why: str) -> None:
-        timeout = self.mission.settings.command_timeout_s
         for v in self._vehicles:
             if v.status in (Status.LANDED, Status.KILLED, Status.IDLE, Status.CONNECTED):
                 continue
             if v.status != Status.LANDING:
                 v.status = Status.LANDING
-                self._submit(v, "land", v.bridge.land, timeout)
+                self._land(v)
         self._progress(f"landing all vehicles ({why})")
         alt = self.mission.takeoff_altitude_m
         limit = self._clock() + alt / max(self.mission.limits.max_descent_mps, 0.1) + 20.0
@@ -518,7 +522,7 @@ class Station:
                 self._submit(v, "kill", v.bridge.kill, timeout)
             elif action == Action.LAND:
                 v.status = Status.LANDING
-                self._submit(v, "land", v.bridge.land, timeout)
+                self._land(v)
             elif action == Action.HOLD:
                 v.status = Status.OVERRIDDEN
                 self._submit(v, "hold", self._hold_mode, v, timeout)
@@ -541,9 +545,29 @@ class Station:
                 self._command_errors.append((v.vid, f"{name}: {e}"))
             self._progress(f"{v.vid}: {name} failed: {e}")
 
+    def _land(self, v: _Vehicle) -> None:
+        """Send LAND on the vehicle's command thread (again later if it fails)."""
+        if v.land_busy:
+            return
+        v.land_busy = True
+        v.commands.submit(self._land_command, v)
+
+    def _land_command(self, v: _Vehicle) -> None:
+        try:
+            v.bridge.land(self.mission.settings.command_timeout_s)
+            v.land_sent = True
+        except BridgeError as e:
+            with self._errors_lock:
+                self._command_errors.append((v.vid, f"land: {e}"))
+            self._progress(f"{v.vid}: land failed: {e} (will retry when its link is back)")
+        finally:
+            v.land_busy = False
+
     def _update_landed(self, views: Mapping[str, VehicleView]) -> None:
         for v in self._vehicles:
             tel = views[v.vid].telemetry
+            if v.status == Status.LANDING and not v.land_sent and tel.link_ok:
+                self._land(v)  # its link came back: land it now
             if v.status in (Status.LANDING, Status.KILLED) and tel.landed and not tel.armed:
                 v.status = Status.LANDED if v.status == Status.LANDING else Status.KILLED
 
