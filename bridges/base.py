@@ -105,12 +105,15 @@ class Pose:
         velocity_enu_mps: (3,) velocity (measured or estimated).
         time_s: Station monotonic time at which it was received.
         source: Who measured it (``"mavlink"``, ``"mocap"``, ...).
+        yaw_enu_rad: Heading (from east, counter-clockwise), or None if the source
+            does not measure it.
     """
 
     position_enu_m: FloatArray
     velocity_enu_mps: FloatArray
     time_s: float
     source: str = ""
+    yaw_enu_rad: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "position_enu_m", _frozen3(self.position_enu_m, "position_enu_m"))

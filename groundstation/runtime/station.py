@@ -185,6 +185,7 @@ class _Vehicle:
     fallback_streak: int = 0
     last_input: FloatArray = field(default_factory=lambda: np.zeros(2))
     last_pose: Pose | None = None
+    hold_enu_m: FloatArray | None = None  # where a braking vehicle holds (xy)
 
 
 class Station:
@@ -619,9 +620,12 @@ class Station:
                 poses[v.index] = pose
             elif self._airborne(v) and v.last_pose is not None:
                 # Not under flock control but in the air: an obstacle for the others.
-                lost = self.supervisor.lost(v.vid)
-                vel = np.zeros(2) if lost else v.last_pose.velocity_enu_mps[:2]
-                obstacles.append(Obstacle(v.last_pose.position_enu_m[:2], vel, flock.r_sep_m))
+                # Braking or lost: it ends (and is held) at its stopping point.
+                if v.hold_enu_m is not None:
+                    here = v.hold_enu_m
+                else:
+                    here = self._stopping_point(v.last_pose)
+                obstacles.append(Obstacle(here, np.zeros(2), flock.r_sep_m))
         self._hold_overridden(views)
         if not states:
             return
@@ -642,18 +646,34 @@ class Station:
             states,
             self._reference(now),
             obstacles,
-            deadline - 0.2 * flock.sample_time_s,
+            deadline - 0.1 * flock.sample_time_s,
             on_result=send,
         )
         self._compute.append(result.compute_ms)
         self._last_step = result
 
     def _hold_overridden(self, views: Mapping[str, VehicleView]) -> None:
+        """BRAKE: stop, then hold the stopping point against drift (wind, a push)."""
         for v in self._vehicles:
             if v.status == Status.OVERRIDDEN and self.supervisor.action(v.vid) == Action.BRAKE:
                 pose = views[v.vid].telemetry.pose
-                if pose is not None:
-                    self._send(v, self._hover(v, pose), None)
+                if pose is None:
+                    continue
+                if v.hold_enu_m is None:
+                    v.hold_enu_m = self._stopping_point(pose)
+                self._send(v, self._hold_setpoint(pose, v.hold_enu_m), None)
+
+    def _stopping_point(self, pose: Pose) -> FloatArray:
+        """Where braking at ū from the measured velocity ends (xy)."""
+        vel = pose.velocity_enu_mps[:2]
+        return pose.position_enu_m[:2] + vel * (
+            float(np.linalg.norm(vel)) / (2.0 * self.mission.flock.max_accel_mps2)
+        )
+
+    def _hold_setpoint(self, pose: Pose, hold_enu_m: FloatArray) -> Setpoint:
+        vxy = self.mission.settings.altitude_gain * (hold_enu_m - pose.position_enu_m[:2])
+        vel = np.array([vxy[0], vxy[1], self._vertical_velocity(pose)])
+        return Setpoint(SetpointKind.VELOCITY, vel, np.zeros(3))
 
     def _vertical_velocity(self, pose: Pose) -> float:
         err = self.mission.takeoff_altitude_m - float(pose.position_enu_m[2])
@@ -799,6 +819,7 @@ class Station:
         )
 
     def _summary(self, completed: bool, reason: str) -> FlightSummary:
+        self._update_landed(self._views(self._clock()))
         vehicles = []
         for v in self._vehicles:
             tel = v.bridge.telemetry()

@@ -1,0 +1,887 @@
+"""The I/O thread of one MAVLink vehicle: the only owner of its socket and parser.
+
+:class:`MavlinkLink` runs one daemon thread. Each cycle it takes every request that
+other threads have posted to its inbox, drains the socket (at most
+``MAX_DATAGRAMS_PER_CYCLE`` reads, so that a flood cannot starve the sends), sends the
+GCS heartbeat (1 Hz), the streamed setpoint (``setpoint_rate_hz``) and the command in
+progress (with its retries), then publishes one immutable :class:`LinkSnapshot` by a
+single reference swap and notifies waiters. Nothing else in the process touches the
+connection; every send still goes through one lock because pymavlink's ``send`` has
+none.
+
+Commands run one at a time (a COMMAND_ACK names the command but not its parameters, so
+two commands of the same id in flight could not be told apart). A command is resent
+with ``confirmation`` incremented every ``command_timeout_s`` until acknowledged, up to
+``command_retries`` resends and never past its deadline; an accepted command may then
+have to be *confirmed* by the heartbeat (a mode shown stably, the armed flag).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import queue
+import select
+import socket
+import struct
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from bridges.base import (
+    BridgeError,
+    CommandRejected,
+    CommandTimeout,
+    FlightMode,
+    Pose,
+    Setpoint,
+    Telemetry,
+)
+from bridges.mavlink import codec
+from bridges.mavlink.modes import Autopilot, ModeRequest, decode_mode
+
+_log = logging.getLogger(__name__)
+
+MAX_DATAGRAMS_PER_CYCLE = 256
+UDP_RECEIVE_BUFFER_BYTES = 1 << 20
+HEARTBEAT_PERIOD_S = 1.0
+MAX_IDLE_S = 0.05  # the loop publishes at least this often, even with nothing to do
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_IN_PROGRESS = 5
+MAV_RESULT_NAMES = {
+    0: "ACCEPTED",
+    1: "TEMPORARILY_REJECTED",
+    2: "DENIED",
+    3: "UNSUPPORTED",
+    4: "FAILED",
+    5: "IN_PROGRESS",
+    6: "CANCELLED",
+    7: "COMMAND_LONG_ONLY",
+    8: "COMMAND_INT_ONLY",
+    9: "UNSUPPORTED_MAV_FRAME",
+}
+# A heartbeat that shows the old mode this soon after the ACK may have been built
+# before the autopilot switched (PX4 builds heartbeats in another task than the one
+# that acknowledges); later than this it means the mode was reverted.
+MODE_ACK_GRACE_S = 0.3
+# MAVLink 2 signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
+_SIGNING_EPOCH_UNIX_S = 1420070400
+
+
+@dataclass(frozen=True, slots=True)
+class MavlinkStats:
+    """Counters and link internals of a :class:`~bridges.mavlink.MavlinkBridge`.
+
+    Attributes:
+        messages_received: Messages parsed from the target autopilot.
+        heartbeats_received: HEARTBEATs among them.
+        foreign_messages: Well-formed messages from other systems/components (ignored).
+        rejected_messages: Messages from the target with non-finite fields (dropped).
+        parse_errors: Byte runs or datagrams that failed to parse (bad CRC, junk, ...).
+        unknown_messages: Frames with a message id outside the dialect (unchecked, dropped).
+        signature_errors: Messages dropped for a missing or wrong MAVLink 2 signature.
+        io_errors: Socket errors survived by the I/O thread.
+        heartbeats_sent: GCS heartbeats sent.
+        commands_sent: COMMAND_LONG messages sent (retries included).
+        commands_retried: COMMAND_LONG resends after an ACK timeout.
+        ekf_flags: Latest EKF_STATUS_REPORT / ESTIMATOR_STATUS flags, or None.
+        streaming_since_s: Station time the current setpoint stream began, or None.
+        home_altitude_amsl_m: Altitude of the local origin (from GLOBAL_POSITION_INT
+            ``alt - relative_alt``), or None if unknown.
+        time_s: Station time of this snapshot.
+    """
+
+    messages_received: int = 0
+    heartbeats_received: int = 0
+    foreign_messages: int = 0
+    rejected_messages: int = 0
+    parse_errors: int = 0
+    unknown_messages: int = 0
+    signature_errors: int = 0
+    io_errors: int = 0
+    heartbeats_sent: int = 0
+    commands_sent: int = 0
+    commands_retried: int = 0
+    ekf_flags: int | None = None
+    streaming_since_s: float | None = None
+    home_altitude_amsl_m: float | None = None
+    time_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSnapshot:
+    """What the I/O thread publishes each cycle (swapped as one reference)."""
+
+    telemetry: Telemetry
+    stats: MavlinkStats
+    alive: bool
+
+
+# ---- requests posted to the I/O thread -------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class VerifyMode:
+    """Confirm a mode change: every heartbeat from the ACK on shows ``request``, the last
+    one at least ``settle_s`` after the ACK."""
+
+    request: ModeRequest
+    settle_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class VerifyArmed:
+    """Confirm an (un)arming: a heartbeat after the ACK shows ``armed``."""
+
+    armed: bool
+
+
+@dataclass(frozen=True, slots=True)
+class CommandRequest:
+    """One COMMAND_LONG to run, answered through ``result``.
+
+    Attributes:
+        label: Human name for errors (``"set mode GUIDED"``).
+        command: MAV_CMD id.
+        params: param1 … param7.
+        deadline_s: Station time after which the command has failed.
+        verify: A heartbeat condition that must follow the ACK, or None.
+        result: Resolved with None, or failed with a :class:`BridgeError`.
+    """
+
+    label: str
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    deadline_s: float
+    verify: VerifyMode | VerifyArmed | None
+    result: Future[None]
+
+
+@dataclass(frozen=True, slots=True)
+class StreamSetpoint:
+    setpoint: Setpoint
+
+
+@dataclass(frozen=True, slots=True)
+class StopStream:
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class SendVision:
+    pose: Pose
+
+
+@dataclass(frozen=True, slots=True)
+class SendOrigin:
+    latitude_e7: int
+    longitude_e7: int
+    altitude_mm: int
+
+
+@dataclass(frozen=True, slots=True)
+class Shutdown:
+    pass
+
+
+Request = CommandRequest | StreamSetpoint | StopStream | SendVision | SendOrigin | Shutdown
+
+
+class _ActiveCommand:
+    """I/O-thread-only state of the command in progress."""
+
+    __slots__ = ("acked_at", "heard_since_send", "mode_seen", "request", "sends", "sent_at")
+
+    def __init__(self, request: CommandRequest) -> None:
+        self.request = request
+        self.sends = 0
+        self.sent_at = -math.inf
+        self.acked_at: float | None = None
+        self.heard_since_send = False  # a heartbeat came after the first send
+        self.mode_seen = False  # a heartbeat after the first send showed the wanted mode
+
+
+def _signing_timestamp_now() -> int:
+    return int((time.time() - _SIGNING_EPOCH_UNIX_S) * 100_000)
+
+
+def _open_connection(address: str, source_system: int, source_component: int) -> Any:
+    conn = mavutil.mavlink_connection(
+        address, source_system=source_system, source_component=source_component
+    )
+    # The process-wide pymavlink dialect may be MAVLink 1 (if pymavlink was imported
+    # before bridges.mavlink set MAVLINK20); this link always speaks MAVLink 2.
+    conn.mav = mavlink2.MAVLink(conn, srcSystem=source_system, srcComponent=source_component)
+    conn.mav.robust_parsing = True
+    conn.WIRE_PROTOCOL_VERSION = mavlink2.WIRE_PROTOCOL_VERSION
+    conn.first_byte = False  # never let mavutil switch the process-wide dialect
+    return conn
+
+
+class MavlinkLink:
+    """The I/O thread of one vehicle; created and driven by ``MavlinkBridge``.
+
+    Args:
+        vehicle_id: The mission's name of the vehicle (for errors and the thread name).
+        address: pymavlink connection string.
+        target_system, target_component: The autopilot's ids; everything else is ignored.
+        source_system, source_component: The station's ids.
+        autopilot: Which custom-mode encoding the vehicle uses.
+        setpoint_rate_hz: Re-send rate of the streamed setpoint.
+        signing_key: 32-byte MAVLink 2 signing key, or None.
+        clock: Station monotonic clock (s).
+
+    Raises:
+        BridgeError: If the connection cannot be opened.
+    """
+
+    def __init__(
+        self,
+        vehicle_id: str,
+        address: str,
+        *,
+        target_system: int,
+        target_component: int,
+        source_system: int,
+        source_component: int,
+        autopilot: Autopilot,
+        setpoint_rate_hz: float,
+        command_timeout_s: float,
+        command_retries: int,
+        signing_key: bytes | None,
+        clock: Callable[[], float],
+    ) -> None:
+        self.vehicle_id = vehicle_id
+        self._target_system = target_system
+        self._target_component = target_component
+        self._source_system = source_system
+        self._autopilot: Autopilot = autopilot
+        self._setpoint_period_s = 1.0 / setpoint_rate_hz
+        self._command_timeout_s = command_timeout_s
+        self._command_retries = command_retries
+        self._clock = clock
+        try:
+            self._conn = _open_connection(address, source_system, source_component)
+        except Exception as e:  # pymavlink raises anything from ValueError to SerialException
+            raise BridgeError(vehicle_id, f"cannot open {address!r}: {e}") from e
+        self._mav: Any = self._conn.mav
+        self._datagrams = isinstance(self._conn, mavutil.mavudp)
+        if self._datagrams:
+            # A burst (a parameter download, a flood of junk) must not overflow the
+            # kernel's default ~200 kB; best effort, the kernel may cap it lower.
+            with contextlib.suppress(OSError):
+                self._conn.port.setsockopt(
+                    socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES
+                )
+        if signing_key is not None:
+            signing = self._mav.signing
+            signing.secret_key = bytes(signing_key)
+            signing.sign_outgoing = True
+            signing.link_id = 0
+            signing.timestamp = _signing_timestamp_now()
+            signing.allow_unsigned_callback = None  # unsigned incoming is rejected
+        self._send_lock = threading.Lock()
+        self._inbox: queue.SimpleQueue[Request] = queue.SimpleQueue()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._published_cond = threading.Condition()
+        self._thread = threading.Thread(target=self._run, name=f"mavlink-{vehicle_id}", daemon=True)
+        self.fatal_error: BaseException | None = None
+
+        # ---- everything below is owned by the I/O thread --------------------------
+        self._last_heartbeat_s: float | None = None
+        self._custom_mode: int | None = None
+        self._mode = FlightMode.OTHER
+        self._mode_name = "UNKNOWN"
+        self._armed = False
+        self._landed: bool | None = None
+        self._ekf_flags: int | None = None
+        self._prearm_ok: bool | None = None
+        self._battery_fraction: float | None = None
+        self._battery_voltage_v: float | None = None
+        self._pose: Pose | None = None
+        self._home_amsl_m: float | None = None
+        self._setpoint_wire: codec.SetpointWire | None = None
+        self._next_setpoint_s = math.inf
+        self._last_setpoint_s: float | None = None
+        self._streaming_since_s: float | None = None
+        self._setpoints_sent = 0
+        self._max_setpoint_gap_s = 0.0
+        self._next_heartbeat_s = -math.inf
+        self._pending: deque[CommandRequest] = deque()
+        self._answers: list[tuple[Future[None], BridgeError | None]] = []
+        self._active: _ActiveCommand | None = None
+        self._counts = dict.fromkeys(
+            (
+                "messages_received",
+                "heartbeats_received",
+                "foreign_messages",
+                "rejected_messages",
+                "parse_errors",
+                "unknown_messages",
+                "signature_errors",
+                "io_errors",
+                "heartbeats_sent",
+                "commands_sent",
+                "commands_retried",
+            ),
+            0,
+        )
+        self.snapshot = self._build_snapshot(clock(), alive=True)
+
+    # ---- called from other threads -----------------------------------------------
+
+    def start(self) -> None:
+        """Start the I/O thread (it sends the first heartbeat at once)."""
+        self._thread.start()
+
+    @property
+    def alive(self) -> bool:
+        """Whether the I/O thread is running."""
+        return self._thread.is_alive()
+
+    def post(self, request: Request) -> None:
+        """Hand a request to the I/O thread and wake it.
+
+        Raises:
+            BridgeError: If the I/O thread is not running.
+        """
+        if not self._thread.is_alive():
+            raise self._dead_error()
+        self._inbox.put(request)
+        # A full wake-up pipe means a wake-up is pending anyway; a closed one, shutdown.
+        with contextlib.suppress(OSError):
+            self._wake_w.send(b"\0")
+
+    def wait_for(self, predicate: Callable[[LinkSnapshot], bool], deadline_s: float) -> bool:
+        """Wait until a published snapshot satisfies ``predicate`` or ``deadline_s`` passes.
+
+        Returns:
+            Whether the predicate held before the deadline.
+        """
+        with self._published_cond:
+            while True:
+                if predicate(self.snapshot):
+                    return True
+                remaining = deadline_s - self._clock()
+                if remaining <= 0.0 or not self._thread.is_alive():
+                    return bool(predicate(self.snapshot))
+                self._published_cond.wait(min(remaining, 0.1))
+
+    def stop(self, join_timeout_s: float) -> None:
+        """Stop the thread (joined within ``join_timeout_s``) and close the connection."""
+        if self._thread.is_alive():
+            self._inbox.put(Shutdown())
+            with contextlib.suppress(OSError):
+                self._wake_w.send(b"\0")
+            self._thread.join(join_timeout_s)
+            if self._thread.is_alive():
+                _log.warning(
+                    "%s: I/O thread did not stop within %.1f s", self.vehicle_id, join_timeout_s
+                )
+        for closer in (self._conn.close, self._wake_r.close, self._wake_w.close):
+            try:
+                closer()
+            except OSError as e:
+                _log.debug("%s: close: %s", self.vehicle_id, e)
+
+    def _dead_error(self) -> BridgeError:
+        if self.fatal_error is not None:
+            return BridgeError(self.vehicle_id, f"I/O thread failed: {self.fatal_error!r}")
+        return BridgeError(self.vehicle_id, "link is closed")
+
+    # ---- the I/O thread -------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as e:  # recorded, every waiter is told, then the thread ends
+            self.fatal_error = e
+            _log.exception("%s: I/O thread failed", self.vehicle_id)
+        finally:
+            self._fail_all()
+            self._publish(self._clock(), alive=False)
+
+    def _loop(self) -> None:
+        while True:
+            now = self._clock()
+            if not self._drain_inbox(now):
+                return
+            self._receive()
+            now = self._clock()
+            self._service_heartbeat(now)
+            self._service_setpoint(now)
+            self._service_command(now)
+            self._publish(now, alive=True)
+            self._sleep(self._next_wakeup(now) - self._clock())
+
+    def _fail_all(self) -> None:
+        error = self._dead_error()
+        if self._active is not None:
+            self._finish(self._active, error)
+        while self._pending:
+            self._pending.popleft().result.set_exception(error)
+        while True:
+            try:
+                request = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+            if isinstance(request, CommandRequest):
+                request.result.set_exception(error)
+
+    def _drain_inbox(self, now: float) -> bool:
+        """Apply every posted request; False on shutdown."""
+        while True:
+            try:
+                request = self._inbox.get_nowait()
+            except queue.Empty:
+                return True
+            if isinstance(request, Shutdown):
+                return False
+            if isinstance(request, CommandRequest):
+                self._pending.append(request)
+            elif isinstance(request, StreamSetpoint):
+                self._start_or_update_stream(request.setpoint, now)
+            elif isinstance(request, StopStream):
+                self._setpoint_wire = None
+                self._next_setpoint_s = math.inf
+                self._last_setpoint_s = None
+                self._streaming_since_s = None
+            elif isinstance(request, SendVision):
+                self._send_vision(request.pose)
+            elif isinstance(request, SendOrigin):
+                self._send(
+                    self._mav.set_gps_global_origin_encode(
+                        self._target_system,
+                        request.latitude_e7,
+                        request.longitude_e7,
+                        request.altitude_mm,
+                        int(time.time() * 1e6),
+                    )
+                )
+
+    def _sleep(self, timeout_s: float) -> None:
+        timeout_s = min(max(timeout_s, 0.0), MAX_IDLE_S)
+        fd = self._conn.fd
+        readers: list[Any] = [self._wake_r] if fd is None else [self._wake_r, fd]
+        if fd is None:
+            timeout_s = min(timeout_s, 0.01)  # a transport without a descriptor is polled
+        try:
+            ready, _, _ = select.select(readers, [], [], timeout_s)
+        except (OSError, ValueError) as e:  # descriptor closed under us
+            self._counts["io_errors"] += 1
+            _log.debug("%s: select: %s", self.vehicle_id, e)
+            time.sleep(timeout_s)
+            return
+        if self._wake_r in ready:
+            try:
+                while self._wake_r.recv(4096):
+                    pass
+            except (BlockingIOError, OSError):
+                pass
+
+    def _next_wakeup(self, now: float) -> float:
+        wake = min(self._next_heartbeat_s, self._next_setpoint_s, now + MAX_IDLE_S)
+        active = self._active
+        if active is not None:
+            wake = min(wake, active.request.deadline_s)
+            if active.acked_at is None:
+                wake = min(wake, active.sent_at + self._command_timeout_s)
+        return wake
+
+    # ---- receiving -----------------------------------------------------------------
+
+    def _receive(self) -> None:
+        for _ in range(MAX_DATAGRAMS_PER_CYCLE):
+            try:
+                data = self._conn.recv()
+            except OSError as e:
+                self._counts["io_errors"] += 1
+                _log.debug("%s: recv: %s", self.vehicle_id, e)
+                return
+            if not data:
+                return
+            self._feed(data, self._clock())
+
+    def _feed(self, data: bytes | bytearray | str, now: float) -> None:
+        if isinstance(data, str):
+            data = data.encode("latin-1")
+        try:
+            messages = self._mav.parse_buffer(data) or []
+        except Exception as e:  # junk must never reach the loop: count it, resync
+            self._counts["parse_errors"] += 1
+            _log.debug("%s: parse: %r", self.vehicle_id, e)
+            self._reset_parser()
+            return
+        for msg in messages:
+            self._handle(msg, now)
+        if self._datagrams and self._mav.buf_len() > 0:
+            # MAVLink over UDP never splits a packet across datagrams: a leftover is a
+            # truncated or bogus packet. Drop it so it cannot swallow the next datagram.
+            self._counts["parse_errors"] += 1
+            self._reset_parser()
+
+    def _reset_parser(self) -> None:
+        mav = self._mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+
+    def _handle(self, msg: Any, now: float) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self._counts["parse_errors"] += 1
+            if "signature" in str(getattr(msg, "reason", "")):
+                self._counts["signature_errors"] += 1
+            return
+        if mtype.startswith("UNKNOWN"):
+            # An id outside the dialect: pymavlink cannot check its CRC, so it may well
+            # be junk. Never a sign of life.
+            self._counts["unknown_messages"] += 1
+            return
+        if (
+            msg.get_srcSystem() != self._target_system
+            or msg.get_srcComponent() != self._target_component
+        ):
+            self._counts["foreign_messages"] += 1
+            return
+        self._counts["messages_received"] += 1
+        self._last_heartbeat_s = now  # any message from the autopilot is a sign of life
+        handler = self._HANDLERS.get(mtype)
+        if handler is not None:
+            handler(self, msg, now)
+
+    def _on_heartbeat(self, msg: Any, now: float) -> None:
+        self._counts["heartbeats_received"] += 1
+        self._custom_mode = int(msg.custom_mode)
+        self._mode, self._mode_name = decode_mode(self._autopilot, self._custom_mode)
+        self._armed = bool(msg.base_mode & codec.MAV_MODE_FLAG_SAFETY_ARMED)
+        active = self._active
+        if active is None or active.sends == 0:
+            return
+        if active.acked_at is not None:
+            self._check_verify(active, now)
+            return
+        # Before the ACK: autopilots often send a heartbeat with the new state first.
+        active.heard_since_send = True
+        verify = active.request.verify
+        if isinstance(verify, VerifyMode) and verify.request.matches(
+            self._autopilot, self._custom_mode
+        ):
+            active.mode_seen = True
+
+    def _on_local_position_ned(self, msg: Any, now: float) -> None:
+        pose = codec.pose_from_local_position_ned(
+            msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, time_s=now
+        )
+        if pose is None:
+            self._counts["rejected_messages"] += 1
+            return
+        self._pose = pose
+
+    def _on_sys_status(self, msg: Any, now: float) -> None:
+        self._prearm_ok = codec.prearm_ok(
+            msg.onboard_control_sensors_present,
+            msg.onboard_control_sensors_enabled,
+            msg.onboard_control_sensors_health,
+        )
+        voltage = codec.sys_status_voltage(msg.voltage_battery)
+        if voltage is not None:
+            self._battery_voltage_v = voltage
+        fraction = codec.battery_fraction(msg.battery_remaining)
+        if fraction is not None:
+            self._battery_fraction = fraction
+
+    def _on_battery_status(self, msg: Any, now: float) -> None:
+        if msg.id != 0:
+            return  # the first battery is the one SYS_STATUS summarises
+        voltage = codec.battery_status_voltage(list(msg.voltages), list(msg.voltages_ext))
+        if voltage is not None:
+            self._battery_voltage_v = voltage
+        fraction = codec.battery_fraction(msg.battery_remaining)
+        if fraction is not None:
+            self._battery_fraction = fraction
+
+    def _on_extended_sys_state(self, msg: Any, now: float) -> None:
+        self._landed = codec.landed_from_state(msg.landed_state)
+
+    def _on_ekf_flags(self, msg: Any, now: float) -> None:
+        self._ekf_flags = int(msg.flags)
+
+    def _on_global_position_int(self, msg: Any, now: float) -> None:
+        self._home_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
+
+    def _on_command_ack(self, msg: Any, now: float) -> None:
+        active = self._active
+        if active is None or msg.command != active.request.command:
+            return
+        if msg.target_system not in (0, self._source_system):
+            return  # an answer to another ground station
+        result = int(msg.result)
+        if result == MAV_RESULT_ACCEPTED:
+            if active.acked_at is None:
+                active.acked_at = now
+                if active.request.verify is None:
+                    self._finish(active, None)
+                elif active.heard_since_send:
+                    self._check_verify(active, now)  # the state may show it already
+        elif result == MAV_RESULT_IN_PROGRESS:
+            active.sent_at = now  # still working on it: do not resend yet
+        else:
+            name = MAV_RESULT_NAMES.get(result, str(result))
+            self._finish(
+                active,
+                CommandRejected(self.vehicle_id, f"{active.request.label} refused: {name}"),
+            )
+
+    _HANDLERS: ClassVar[Mapping[str, Callable[[MavlinkLink, Any, float], None]]] = {
+        "HEARTBEAT": _on_heartbeat,
+        "LOCAL_POSITION_NED": _on_local_position_ned,
+        "SYS_STATUS": _on_sys_status,
+        "BATTERY_STATUS": _on_battery_status,
+        "EXTENDED_SYS_STATE": _on_extended_sys_state,
+        "EKF_STATUS_REPORT": _on_ekf_flags,
+        "ESTIMATOR_STATUS": _on_ekf_flags,
+        "GLOBAL_POSITION_INT": _on_global_position_int,
+        "COMMAND_ACK": _on_command_ack,
+    }
+
+    # ---- commands --------------------------------------------------------------------
+
+    def _check_verify(self, active: _ActiveCommand, now: float) -> None:
+        verify = active.request.verify
+        assert active.acked_at is not None
+        if isinstance(verify, VerifyArmed):
+            if self._armed == verify.armed:
+                self._finish(active, None)
+        elif isinstance(verify, VerifyMode):
+            assert self._custom_mode is not None
+            since_ack = now - active.acked_at
+            if verify.request.matches(self._autopilot, self._custom_mode):
+                active.mode_seen = True
+                if since_ack >= verify.settle_s:
+                    self._finish(active, None)
+            elif active.mode_seen or since_ack > MODE_ACK_GRACE_S:
+                self._finish(
+                    active,
+                    CommandRejected(
+                        self.vehicle_id,
+                        f"{active.request.label}: acknowledged, but the vehicle reports "
+                        f"{self._mode_name} {since_ack:.2f} s later (mode reverted)",
+                    ),
+                )
+
+    def _service_command(self, now: float) -> None:
+        if self._active is None:
+            while self._pending:
+                request = self._pending.popleft()
+                if not request.result.set_running_or_notify_cancel():
+                    continue
+                self._active = _ActiveCommand(request)
+                break
+        active = self._active
+        if active is None:
+            return
+        request = active.request
+        if now >= request.deadline_s:
+            if active.acked_at is not None:
+                reason = "acknowledged but not confirmed by the heartbeat in time"
+            else:
+                reason = f"no COMMAND_ACK after {active.sends} send(s)"
+            self._finish(active, CommandTimeout(self.vehicle_id, f"{request.label}: {reason}"))
+            self._service_command(now)  # start the next one right away
+            return
+        if active.acked_at is not None or now - active.sent_at < self._command_timeout_s:
+            return
+        if active.sends > self._command_retries:
+            self._finish(
+                active,
+                CommandTimeout(
+                    self.vehicle_id, f"{request.label}: no COMMAND_ACK after {active.sends} sends"
+                ),
+            )
+            self._service_command(now)
+            return
+        if active.sends > 0:
+            self._counts["commands_retried"] += 1
+        try:
+            msg = self._mav.command_long_encode(
+                self._target_system,
+                self._target_component,
+                request.command,
+                min(active.sends, 255),
+                *request.params,
+            )
+        except (struct.error, TypeError, ValueError, OverflowError) as e:
+            self._finish(
+                active, BridgeError(self.vehicle_id, f"{request.label}: cannot encode: {e}")
+            )
+            return
+        self._send(msg)
+        self._counts["commands_sent"] += 1
+        active.sends += 1
+        active.sent_at = now
+
+    def _finish(self, active: _ActiveCommand, error: BridgeError | None) -> None:
+        if self._active is active:
+            self._active = None
+        # Answered after the next publish, so that a caller who gets the answer already
+        # sees the telemetry that caused it (armed after arm(), the reverted mode, ...).
+        self._answers.append((active.request.result, error))
+
+    # ---- periodic sends ----------------------------------------------------------
+
+    def _send(self, msg: Any) -> None:
+        signing = self._mav.signing
+        if signing.sign_outgoing:
+            # pymavlink only adds 1 per packet: keep the timestamp on the wall clock, or a
+            # vehicle that reboots would see a stream over a minute old and reject it.
+            signing.timestamp = max(signing.timestamp, _signing_timestamp_now())
+        try:
+            with self._send_lock:  # pymavlink's send() has no lock of its own
+                self._mav.send(msg)
+        except OSError as e:
+            self._counts["io_errors"] += 1
+            _log.debug("%s: send: %s", self.vehicle_id, e)
+
+    def _service_heartbeat(self, now: float) -> None:
+        if now < self._next_heartbeat_s:
+            return
+        self._send(
+            self._mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)
+        )
+        self._counts["heartbeats_sent"] += 1
+        self._next_heartbeat_s += HEARTBEAT_PERIOD_S
+        if self._next_heartbeat_s <= now:
+            self._next_heartbeat_s = now + HEARTBEAT_PERIOD_S
+
+    def _start_or_update_stream(self, setpoint: Setpoint, now: float) -> None:
+        try:
+            wire = codec.setpoint_to_wire(setpoint)
+        except ValueError as e:  # the bridge checked already; never put it on the wire
+            self._counts["rejected_messages"] += 1
+            _log.error("%s: setpoint dropped: %s", self.vehicle_id, e)
+            return
+        self._setpoint_wire = wire
+        if self._streaming_since_s is None:
+            self._streaming_since_s = now
+            self._next_setpoint_s = now  # a new stream goes out at once
+        elif self._last_setpoint_s is None or now - self._last_setpoint_s >= 0.5 * (
+            self._setpoint_period_s
+        ):
+            self._next_setpoint_s = now  # a fresh setpoint goes out now, not at the next tick
+
+    def _service_setpoint(self, now: float) -> None:
+        wire = self._setpoint_wire
+        if wire is None or now < self._next_setpoint_s:
+            return
+        self._send(
+            self._mav.set_position_target_local_ned_encode(
+                int(now * 1000.0) & 0xFFFFFFFF,
+                self._target_system,
+                self._target_component,
+                codec.MAV_FRAME_LOCAL_NED,
+                wire.type_mask,
+                0.0,
+                0.0,
+                0.0,
+                *wire.velocity_ned_mps,
+                *wire.accel_ned_mps2,
+                wire.yaw_ned_rad,
+                0.0,
+            )
+        )
+        if self._last_setpoint_s is not None:
+            self._max_setpoint_gap_s = max(self._max_setpoint_gap_s, now - self._last_setpoint_s)
+        self._last_setpoint_s = now
+        self._setpoints_sent += 1
+        self._next_setpoint_s += self._setpoint_period_s  # a steady grid, not drifting
+        if self._next_setpoint_s <= now:  # fell behind by a whole period: restart the grid
+            self._next_setpoint_s = now + self._setpoint_period_s
+
+    def _send_vision(self, pose: Pose) -> None:
+        try:
+            usec, position_ned, yaw_ned = codec.vision_fields(pose)
+        except ValueError as e:
+            self._counts["rejected_messages"] += 1
+            _log.error("%s: pose not forwarded: %s", self.vehicle_id, e)
+            return
+        covariance = [math.nan] + [0.0] * 20  # NaN first: covariance unknown
+        self._send(
+            self._mav.vision_position_estimate_encode(
+                usec, *position_ned, 0.0, 0.0, yaw_ned, covariance, 0
+            )
+        )
+
+    # ---- publishing ------------------------------------------------------------------
+
+    def _ready(self) -> bool:
+        if self._ekf_flags is not None:
+            return codec.ekf_ready(self._ekf_flags)
+        return bool(self._prearm_ok)
+
+    def _build_snapshot(self, now: float, *, alive: bool) -> LinkSnapshot:
+        telemetry = Telemetry(
+            vehicle_id=self.vehicle_id,
+            pose=self._pose,
+            mode=self._mode,
+            mode_name=self._mode_name,
+            armed=self._armed,
+            landed=(not self._armed) if self._landed is None else self._landed,
+            ready=self._ready(),
+            battery_fraction=self._battery_fraction,
+            battery_voltage_v=self._battery_voltage_v,
+            last_heartbeat_s=self._last_heartbeat_s,
+            link_ok=False,  # computed by the reader from the heartbeat age
+            setpoints_sent=self._setpoints_sent,
+            max_setpoint_gap_s=self._max_setpoint_gap_s,
+            time_s=now,
+        )
+        stats = MavlinkStats(
+            **self._counts,
+            ekf_flags=self._ekf_flags,
+            streaming_since_s=self._streaming_since_s,
+            home_altitude_amsl_m=self._home_amsl_m,
+            time_s=now,
+        )
+        return LinkSnapshot(telemetry, stats, alive)
+
+    def _publish(self, now: float, *, alive: bool) -> None:
+        snapshot = self._build_snapshot(now, alive=alive)
+        with self._published_cond:
+            self.snapshot = snapshot  # one reference swap; readers never lock
+            self._published_cond.notify_all()
+        answers, self._answers = self._answers, []
+        for future, error in answers:
+            if future.done():
+                continue
+            if error is None:
+                future.set_result(None)
+            else:
+                future.set_exception(error)
+
+
+__all__ = [
+    "CommandRequest",
+    "LinkSnapshot",
+    "MavlinkLink",
+    "MavlinkStats",
+    "SendOrigin",
+    "SendVision",
+    "StopStream",
+    "StreamSetpoint",
+    "VerifyArmed",
+    "VerifyMode",
+]

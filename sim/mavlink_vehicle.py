@@ -1,0 +1,1826 @@
+"""Simulated ArduCopter-like vehicles that speak real MAVLink 2 over UDP.
+
+Two layers, one concept each:
+
+* :class:`SimVehicle` is the vehicle: a double integrator in its own local NED frame
+  (x north, y east, z down, metres; ground at z = 0), an ArduCopter-like mode and
+  arming logic, and a MAVLink 2 endpoint that parses datagrams and produces packed
+  datagrams. It owns no socket and no thread and reads no clock: time advances only
+  through :meth:`SimVehicle.step`, so tests drive it deterministically.
+* :class:`SimFleet` runs N such vehicles in one process on one loop thread that
+  selects over one UDP socket per vehicle (bound to 127.0.0.1) and steps the physics at
+  a fixed rate. Other threads reach the vehicles only through the fleet's methods,
+  which hand a call to the loop thread and wait for its result.
+
+Behaviour a client must know (all times are vehicle time since boot, seconds):
+
+* Start-up: for ``ready_after_s`` the estimator has no position. EKF_STATUS_REPORT
+  lacks the position flags, SYS_STATUS reports the AHRS, GPS and pre-arm bits unhealthy,
+  and LOCAL_POSITION_NED / GLOBAL_POSITION_INT are not sent. A change to GUIDED,
+  LOITER or BRAKE is ACKed ACCEPTED, shows in an immediate HEARTBEAT, and is reverted
+  to the previous mode :data:`MODE_REVERT_DELAY_S` later with the STATUSTEXT
+  ``"Mode change to GUIDED failed: requires position"``. Arming fails with
+  ``"PreArm: Need Position Estimate"``. At ready the STATUSTEXT
+  ``"EKF3 IMU0 is using GPS"`` is sent and the position streams start.
+* A HEARTBEAT is sent at once whenever the mode or the arming state changes, besides
+  the 1 Hz stream.
+* Refusals are COMMAND_ACK ``MAV_RESULT_FAILED`` (state does not allow it) or
+  ``MAV_RESULT_DENIED`` (malformed parameters), each with a STATUSTEXT.
+* Retries (same command and parameters, ``confirmation`` > 0) of mode, arm, takeoff
+  and land commands are answered with the first result without running them again.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import queue
+import random
+import select
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from dataclasses import asdict, dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from groundstation.errors import ConfigError, GroundStationError
+
+ARGUMENTS_SOURCE = "<arguments>"
+
+# ArduCopter behaviour, simplified.
+MODE_REVERT_DELAY_S = 0.3
+"""How long a mode that needs a position shows before it is reverted (not ready)."""
+GUID_TIMEOUT_S = 3.0
+"""Default GUID_TIMEOUT: velocity/acceleration targets older than this become zero."""
+AUTO_DISARM_DELAY_S = 10.0
+"""Default DISARM_DELAY: armed, landed and no takeoff for this long disarms."""
+TAKEOFF_CLIMB_RATE_MPS = 1.0
+TAKEOFF_TOLERANCE_M = 0.1
+TAKEOFF_DECEL_MPS2 = 0.5
+LAND_DESCENT_RATE_MPS = 0.5
+MAX_CLIMB_RATE_MPS = 2.5
+MAX_DESCENT_RATE_MPS = 1.5
+AIRBORNE_HEIGHT_M = 0.05
+"""Height above ground (m) above which a vehicle taking off no longer counts as landed."""
+FORCE_DISARM_MAGIC = 21196
+"""``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in flight (a kill)."""
+VELOCITY_GAIN_PER_S = 3.0
+POSITION_GAIN_PER_S = 1.0
+HOLD_CAPTURE_SPEED_MPS = 0.2
+"""A braking vehicle captures its hold position once slower than this."""
+GRAVITY_MPS2 = 9.80665
+BATTERY_FULL_V = 16.8
+BATTERY_EMPTY_V = 13.2
+BATTERY_CELLS = 4
+BATTERY_CRITICAL_FRACTION = 0.15
+DEFAULT_ORIGIN_LAT_DEG = -35.363261
+DEFAULT_ORIGIN_LON_DEG = 149.165230
+DEFAULT_ORIGIN_ALT_M = 584.0
+EARTH_RADIUS_M = 6378137.0
+SIGNING_EPOCH_UNIX_S = 1420070400
+"""MAVLink 2 signing timestamps count 10 µs units since 2015-01-01 00:00 UTC."""
+COMMAND_CACHE_S = 10.0
+"""How long a command result is kept to answer retries of it."""
+SIGNING_NOTICE = "Rejected unsigned or badly signed MAVLink"
+
+# type_mask bits of SET_POSITION_TARGET_LOCAL_NED (1 = ignore the field).
+_MASK_POS = 0b000000000111
+_MASK_VEL = 0b000000111000
+_MASK_ACC = 0b000111000000
+_MASK_FORCE = 1 << 9
+_MASK_YAW = 1 << 10
+_MASK_YAW_RATE = 1 << 11
+TYPE_MASK_VELOCITY = 3527
+TYPE_MASK_ACCEL = 3135
+TYPE_MASK_VELOCITY_ACCEL = 3079
+TYPE_MASK_POSITION = 3576
+TYPE_MASK_POSITION_VELOCITY_ACCEL = 3072
+
+_SENSORS_PRESENT = (
+    mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink2.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink2.MAV_SYS_STATUS_AHRS
+    | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
+    | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+)
+_SENSORS_NEED_POSITION = (
+    mavlink2.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink2.MAV_SYS_STATUS_AHRS
+    | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+)
+_EKF_FLAGS_BOOTING = (
+    mavlink2.EKF_ATTITUDE
+    | mavlink2.EKF_VELOCITY_VERT
+    | mavlink2.EKF_POS_VERT_ABS
+    | mavlink2.EKF_CONST_POS_MODE
+)
+_EKF_FLAGS_READY = (
+    mavlink2.EKF_ATTITUDE
+    | mavlink2.EKF_VELOCITY_HORIZ
+    | mavlink2.EKF_VELOCITY_VERT
+    | mavlink2.EKF_POS_HORIZ_REL
+    | mavlink2.EKF_POS_HORIZ_ABS
+    | mavlink2.EKF_POS_VERT_ABS
+    | mavlink2.EKF_PRED_POS_HORIZ_REL
+    | mavlink2.EKF_PRED_POS_HORIZ_ABS
+)
+_CAPABILITIES = (
+    mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+)
+_FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255  # "ArduCopter 4.5.0 official"
+
+MSG_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+MSG_SYS_STATUS = mavlink2.MAVLINK_MSG_ID_SYS_STATUS
+MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+MSG_LOCAL_POSITION_NED = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+MSG_GLOBAL_POSITION_INT = mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+MSG_GPS_GLOBAL_ORIGIN = mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+MSG_BATTERY_STATUS = mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS
+MSG_AUTOPILOT_VERSION = mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+MSG_EKF_STATUS_REPORT = mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT
+MSG_HOME_POSITION = mavlink2.MAVLINK_MSG_ID_HOME_POSITION
+MSG_EXTENDED_SYS_STATE = mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+
+DEFAULT_STREAM_RATES_HZ: dict[int, float] = {
+    MSG_HEARTBEAT: 1.0,
+    MSG_SYS_STATUS: 1.0,
+    MSG_BATTERY_STATUS: 1.0,
+    MSG_EKF_STATUS_REPORT: 1.0,
+    MSG_EXTENDED_SYS_STATE: 1.0,
+    MSG_LOCAL_POSITION_NED: 20.0,
+    MSG_ATTITUDE: 4.0,
+    MSG_GLOBAL_POSITION_INT: 4.0,
+    MSG_HOME_POSITION: 0.0,
+    MSG_GPS_GLOBAL_ORIGIN: 0.0,
+}
+"""Messages a client may set the rate of (MAV_CMD_SET_MESSAGE_INTERVAL), at their
+default rates; 0 means off by default. Rates above the physics rate are capped at one
+message per step."""
+
+
+class SimVehicleError(GroundStationError):
+    """The simulated vehicles cannot do what they were asked (fleet not running, ...)."""
+
+
+class CopterMode(enum.IntEnum):
+    """The ArduCopter modes (``custom_mode``) this simulator knows."""
+
+    STABILIZE = 0
+    GUIDED = 4
+    LOITER = 5
+    LAND = 9
+    BRAKE = 17
+
+
+_MODES_NEEDING_POSITION = frozenset({CopterMode.GUIDED, CopterMode.LOITER, CopterMode.BRAKE})
+_ARMABLE_MODES = frozenset({CopterMode.STABILIZE, CopterMode.GUIDED, CopterMode.LOITER})
+
+
+class _Phase(enum.Enum):
+    GROUND = "ground"
+    TAKEOFF = "takeoff"
+    FLYING = "flying"
+    FALLING = "falling"
+
+
+class _Kind(enum.Enum):
+    POS = "position"
+    VEL = "velocity"
+    ACC = "accel"
+    VEL_ACC = "velocity+accel"
+    POS_VEL = "position+velocity"
+    POS_VEL_ACC = "position+velocity+accel"
+
+
+_KINDS_BY_USE = {
+    (True, False, False): _Kind.POS,
+    (False, True, False): _Kind.VEL,
+    (False, False, True): _Kind.ACC,
+    (False, True, True): _Kind.VEL_ACC,
+    (True, True, False): _Kind.POS_VEL,
+    (True, True, True): _Kind.POS_VEL_ACC,
+}
+
+_PARAM_DEFAULTS: tuple[tuple[str, float], ...] = (
+    ("SYSID_THISMAV", 1.0),
+    ("GUID_TIMEOUT", GUID_TIMEOUT_S),
+    ("DISARM_DELAY", AUTO_DISARM_DELAY_S),
+    ("WPNAV_SPEED", 500.0),
+    ("WPNAV_ACCEL", 300.0),
+    ("PILOT_SPEED_UP", MAX_CLIMB_RATE_MPS * 100.0),
+    ("PILOT_SPEED_DN", MAX_DESCENT_RATE_MPS * 100.0),
+    ("LAND_SPEED", LAND_DESCENT_RATE_MPS * 100.0),
+    ("FS_GCS_ENABLE", 0.0),
+)
+"""Parameters the vehicle answers (all REAL32). GUID_TIMEOUT (s) and DISARM_DELAY (s)
+take effect when set; SYSID_THISMAV is read-only; the rest are informational."""
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _positive(value: float, key: str, *, allow_zero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(ARGUMENTS_SOURCE, key, f"must be a number, got {value!r}")
+    out = float(value)
+    if not math.isfinite(out) or out < 0.0 or (out == 0.0 and not allow_zero):
+        bound = "non-negative" if allow_zero else "positive"
+        raise ConfigError(ARGUMENTS_SOURCE, key, f"must be finite and {bound}, got {value!r}")
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleConfig:
+    """How one simulated vehicle is built.
+
+    Attributes:
+        sysid: MAVLink system id, 1..254 (255 is the ground station's).
+        start_position_ned_m: (north, east, down) start in the vehicle's local NED frame,
+            metres; down must be 0 (vehicles start on the ground).
+        compid: MAVLink component id of the autopilot, 1..255.
+        ready_after_s: Seconds after boot until the estimator has a position.
+        max_accel_mps2: Saturation of the horizontal acceleration norm (and of the
+            vertical acceleration), m/s².
+        max_speed_mps: Saturation of the horizontal speed, m/s.
+        battery_flight_s: Seconds of armed time that drain a full battery.
+        signing_key: 32-byte MAVLink 2 signing key, or None for no signing.
+        origin_lat_deg: Latitude of the local frame's origin, degrees.
+        origin_lon_deg: Longitude of the local frame's origin, degrees.
+        origin_alt_m: Altitude (AMSL) of the ground, metres.
+
+    Raises:
+        ConfigError: On an impossible value (path ``"<arguments>"``, key ``vehicle.*``).
+    """
+
+    sysid: int
+    start_position_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    compid: int = 1
+    ready_after_s: float = 2.0
+    max_accel_mps2: float = 3.0
+    max_speed_mps: float = 5.0
+    battery_flight_s: float = 600.0
+    signing_key: bytes | None = None
+    origin_lat_deg: float = DEFAULT_ORIGIN_LAT_DEG
+    origin_lon_deg: float = DEFAULT_ORIGIN_LON_DEG
+    origin_alt_m: float = DEFAULT_ORIGIN_ALT_M
+
+    def __post_init__(self) -> None:
+        for key, value, low, high in (
+            ("sysid", self.sysid, 1, 254),
+            ("compid", self.compid, 1, 255),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise ConfigError(
+                    ARGUMENTS_SOURCE, f"vehicle.{key}", f"must be an integer in [{low}, {high}]"
+                )
+        start = tuple(float(v) for v in self.start_position_ned_m)
+        if len(start) != 3 or not _finite(*start):
+            raise ConfigError(
+                ARGUMENTS_SOURCE, "vehicle.start_position_ned_m", "must be 3 finite numbers"
+            )
+        if start[2] != 0.0:
+            raise ConfigError(
+                ARGUMENTS_SOURCE,
+                "vehicle.start_position_ned_m",
+                "down must be 0: vehicles start on the ground",
+            )
+        object.__setattr__(self, "start_position_ned_m", start)
+        _positive(self.ready_after_s, "vehicle.ready_after_s", allow_zero=True)
+        _positive(self.max_accel_mps2, "vehicle.max_accel_mps2")
+        _positive(self.max_speed_mps, "vehicle.max_speed_mps")
+        _positive(self.battery_flight_s, "vehicle.battery_flight_s")
+        if self.signing_key is not None and (
+            not isinstance(self.signing_key, bytes) or len(self.signing_key) != 32
+        ):
+            raise ConfigError(ARGUMENTS_SOURCE, "vehicle.signing_key", "must be 32 bytes")
+        if not (_finite(self.origin_lat_deg) and -90.0 <= self.origin_lat_deg <= 90.0):
+            raise ConfigError(ARGUMENTS_SOURCE, "vehicle.origin_lat_deg", "must be in [-90, 90]")
+        if not (_finite(self.origin_lon_deg) and -180.0 <= self.origin_lon_deg <= 180.0):
+            raise ConfigError(ARGUMENTS_SOURCE, "vehicle.origin_lon_deg", "must be in [-180, 180]")
+        if not _finite(self.origin_alt_m):
+            raise ConfigError(ARGUMENTS_SOURCE, "vehicle.origin_alt_m", "must be finite")
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleCounts:
+    """What a vehicle received and did with it, since boot.
+
+    Attributes:
+        messages_received: Decoded, accepted messages (any type).
+        messages_sent: Messages put on the wire (garbage included).
+        gcs_heartbeats: HEARTBEATs from a ground station (type MAV_TYPE_GCS).
+        commands: COMMAND_LONG / COMMAND_INT addressed to this vehicle.
+        setpoints_accepted: SET_POSITION_TARGET_LOCAL_NED taken as the new target.
+        setpoints_ignored_mode: Setpoints dropped because the mode is not GUIDED.
+        setpoints_ignored_takeoff: Setpoints dropped during the takeoff climb.
+        setpoints_unsupported: Setpoints with a frame or type_mask not simulated.
+        nonfinite_dropped: Setpoints and external poses dropped for NaN/inf fields.
+        wrong_target: Messages addressed to another system or component.
+        signature_rejected: Frames dropped for a missing or wrong signature.
+        malformed: Pieces of bytes that were not a valid MAVLink frame.
+        unhandled: Valid messages the simulator does nothing with.
+        vision_position_estimates: VISION_POSITION_ESTIMATE received.
+        odometry: ODOMETRY received.
+        gps_global_origins: SET_GPS_GLOBAL_ORIGIN received.
+    """
+
+    messages_received: int = 0
+    messages_sent: int = 0
+    gcs_heartbeats: int = 0
+    commands: int = 0
+    setpoints_accepted: int = 0
+    setpoints_ignored_mode: int = 0
+    setpoints_ignored_takeoff: int = 0
+    setpoints_unsupported: int = 0
+    nonfinite_dropped: int = 0
+    wrong_target: int = 0
+    signature_rejected: int = 0
+    malformed: int = 0
+    unhandled: int = 0
+    vision_position_estimates: int = 0
+    odometry: int = 0
+    gps_global_origins: int = 0
+
+
+_COUNT_NAMES = tuple(VehicleCounts.__dataclass_fields__)
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """A snapshot of one simulated vehicle (its own local NED frame).
+
+    Attributes:
+        sysid: MAVLink system id.
+        time_s: Vehicle time since boot, s.
+        position_ned_m: (north, east, down) position, m.
+        velocity_ned_mps: (north, east, down) velocity, m/s.
+        accel_ned_mps2: Acceleration applied in the last step, m/s².
+        mode: Current flight mode.
+        armed: Whether the motors are armed.
+        landed: Whether the vehicle is on the ground.
+        ready: Whether the estimator has a position.
+        taking_off: Whether a takeoff climb is in progress.
+        falling: Whether it is falling after an in-flight kill.
+        battery_fraction: Remaining charge in [0, 1].
+        battery_voltage_v: Pack voltage, V.
+        pose_stream_enabled: Whether LOCAL_POSITION_NED is being sent.
+        push_ned_mps2: Constant disturbance acceleration, m/s².
+        counts: Counters since boot.
+    """
+
+    sysid: int
+    time_s: float
+    position_ned_m: tuple[float, float, float]
+    velocity_ned_mps: tuple[float, float, float]
+    accel_ned_mps2: tuple[float, float, float]
+    mode: CopterMode
+    armed: bool
+    landed: bool
+    ready: bool
+    taking_off: bool
+    falling: bool
+    battery_fraction: float
+    battery_voltage_v: float
+    pose_stream_enabled: bool
+    push_ned_mps2: tuple[float, float, float]
+    counts: VehicleCounts
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready form (the mode by name)."""
+        out = asdict(self)
+        out["mode"] = self.mode.name
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class ReceiveResult:
+    """What :meth:`SimVehicle.receive` made of one datagram.
+
+    Attributes:
+        accepted: Messages decoded and handled.
+        rejected: Frames dropped for their signature.
+        malformed: Pieces that were not valid MAVLink.
+        reply_to_sender: Packed datagrams for the datagram's sender only (the
+            one-time notice that unsigned traffic is rejected).
+    """
+
+    accepted: int
+    rejected: int
+    malformed: int
+    reply_to_sender: tuple[bytes, ...] = ()
+
+
+@dataclass(slots=True)
+class _Target:
+    kind: _Kind
+    position_ned_m: np.ndarray
+    velocity_ned_mps: np.ndarray
+    accel_ned_mps2: np.ndarray
+    time_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class _RecentCommand:
+    params: tuple[float, ...]
+    result: int
+    time_s: float
+
+
+class _Outbox:
+    """The ``file`` of a pymavlink MAVLink object: collects packed frames."""
+
+    def __init__(self) -> None:
+        self.frames: list[bytes] = []
+
+    def write(self, data: bytes) -> None:
+        self.frames.append(bytes(data))
+
+
+def _same_params(a: Sequence[float], b: Sequence[float]) -> bool:
+    return len(a) == len(b) and all(
+        x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(a, b, strict=True)
+    )
+
+
+def _norm_clamp(vec: np.ndarray, limit: float) -> np.ndarray:
+    norm = float(np.linalg.norm(vec))
+    return vec * (limit / norm) if norm > limit else vec
+
+
+def _text(value: object) -> str:
+    if isinstance(value, bytes | bytearray):
+        return bytes(value).rstrip(b"\0").decode("ascii", errors="replace")
+    return str(value).rstrip("\0")
+
+
+def signing_timestamp_now(unix_time_s: float | None = None) -> int:
+    """The MAVLink 2 signing timestamp (10 µs units since 2015-01-01) of a wall time.
+
+    Args:
+        unix_time_s: Seconds since the Unix epoch; ``time.time()`` if omitted.
+    """
+    now = time.time() if unix_time_s is None else unix_time_s
+    return max(0, int((now - SIGNING_EPOCH_UNIX_S) * 100_000))
+
+
+class SimVehicle:
+    """One simulated ArduCopter-like vehicle: physics, autopilot logic, MAVLink codec.
+
+    Not thread-safe: one owner calls every method (the fleet's loop thread, or a test).
+
+    Args:
+        config: How the vehicle is built.
+        seed: Seed of the random bytes sent by :meth:`queue_garbage`.
+        signing_unix_time_s: Wall time (s since the Unix epoch) that the outgoing
+            signing timestamps start from; ``time.time()`` if omitted. Only used with
+            a signing key.
+    """
+
+    def __init__(
+        self, config: VehicleConfig, *, seed: int = 0, signing_unix_time_s: float | None = None
+    ) -> None:
+        self._config = config
+        self._rng = random.Random(seed)
+        self._outbox = _Outbox()
+        self._mav = mavlink2.MAVLink(
+            self._outbox, srcSystem=config.sysid, srcComponent=config.compid
+        )
+        self._mav.robust_parsing = True
+        self._signing_t0 = 0
+        if config.signing_key is not None:
+            self._signing_t0 = signing_timestamp_now(signing_unix_time_s)
+            self._mav.signing.secret_key = config.signing_key
+            self._mav.signing.sign_outgoing = True
+            self._mav.signing.link_id = 0
+            self._mav.signing.timestamp = self._signing_t0
+        self._signing_notice_sent = False
+
+        self._time_s = 0.0
+        self._position = np.array(config.start_position_ned_m, dtype=np.float64)
+        self._velocity = np.zeros(3)
+        self._accel = np.zeros(3)
+        self._push = np.zeros(3)
+        self._phase = _Phase.GROUND
+        self._landed = True
+        self._armed = False
+        self._mode = CopterMode.STABILIZE
+        self._revert: tuple[float, CopterMode, CopterMode] | None = None  # (at, to, failed)
+        self._was_ready = self.ready
+        self._takeoff_altitude_m = 0.0
+        self._auto_disarm_at: float | None = None
+        self._target: _Target | None = None
+        self._hold_ne: np.ndarray | None = None
+        self._hold_d: float | None = None
+        self._battery_fraction = 1.0
+        self._pose_stream = True
+        self._params: dict[str, float] = dict(_PARAM_DEFAULTS)
+        self._params["SYSID_THISMAV"] = float(config.sysid)
+        self._params["WPNAV_SPEED"] = config.max_speed_mps * 100.0
+        self._params["WPNAV_ACCEL"] = config.max_accel_mps2 * 100.0
+        self._intervals_s: dict[int, float | None] = {}
+        self._next_due_s: dict[int, float] = {}
+        for msg_id in DEFAULT_STREAM_RATES_HZ:
+            self._restore_default_interval(msg_id)
+        self._recent_commands: dict[tuple[int, int, int], _RecentCommand] = {}
+        self._counts: dict[str, int] = dict.fromkeys(_COUNT_NAMES, 0)
+
+    # ------------------------------------------------------------------ properties
+
+    @property
+    def config(self) -> VehicleConfig:
+        """How the vehicle was built."""
+        return self._config
+
+    @property
+    def sysid(self) -> int:
+        """MAVLink system id."""
+        return self._config.sysid
+
+    @property
+    def time_s(self) -> float:
+        """Vehicle time since boot, s."""
+        return self._time_s
+
+    @property
+    def ready(self) -> bool:
+        """Whether the estimator has a position (``ready_after_s`` has passed)."""
+        return self._time_s >= self._config.ready_after_s
+
+    @property
+    def mode(self) -> CopterMode:
+        """Current flight mode."""
+        return self._mode
+
+    def snapshot(self) -> VehicleState:
+        """The vehicle's state now, as an immutable value."""
+        return VehicleState(
+            sysid=self.sysid,
+            time_s=self._time_s,
+            position_ned_m=_tuple3(self._position),
+            velocity_ned_mps=_tuple3(self._velocity),
+            accel_ned_mps2=_tuple3(self._accel),
+            mode=self._mode,
+            armed=self._armed,
+            landed=self._landed,
+            ready=self.ready,
+            taking_off=self._phase is _Phase.TAKEOFF,
+            falling=self._phase is _Phase.FALLING,
+            battery_fraction=self._battery_fraction,
+            battery_voltage_v=self._battery_voltage_v(),
+            pose_stream_enabled=self._pose_stream,
+            push_ned_mps2=_tuple3(self._push),
+            counts=VehicleCounts(**self._counts),
+        )
+
+    # ------------------------------------------------------------------ faults
+
+    def set_pose_stream(self, enabled: bool) -> None:
+        """Stop or resume LOCAL_POSITION_NED (a frozen pose stream); nothing else."""
+        self._pose_stream = bool(enabled)
+
+    def set_battery_fraction(self, fraction: float) -> None:
+        """Set the remaining charge.
+
+        Args:
+            fraction: Charge in [0, 1].
+
+        Raises:
+            ConfigError: If it is not a finite number in [0, 1].
+        """
+        value = float(fraction)
+        if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+            raise ConfigError(ARGUMENTS_SOURCE, "battery", f"must be in [0, 1], got {fraction!r}")
+        self._battery_fraction = value
+
+    def set_push(self, accel_ned_mps2: Sequence[float]) -> None:
+        """Set a constant disturbance acceleration added after the controller.
+
+        Args:
+            accel_ned_mps2: (north, east, down) acceleration, m/s².
+
+        Raises:
+            ConfigError: If it is not 3 finite numbers.
+        """
+        push = np.array([float(v) for v in accel_ned_mps2], dtype=np.float64)
+        if push.shape != (3,) or not np.all(np.isfinite(push)):
+            raise ConfigError(ARGUMENTS_SOURCE, "push", "must be 3 finite numbers (m/s², NED)")
+        self._push = push
+
+    def queue_garbage(self, count: int) -> None:
+        """Queue ``count`` datagrams of random bytes and ``count`` NaN LOCAL_POSITION_NED.
+
+        Args:
+            count: How many of each, 1..1000.
+
+        Raises:
+            ConfigError: If ``count`` is out of range.
+        """
+        if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 1000:
+            raise ConfigError(
+                ARGUMENTS_SOURCE, "garbage", f"count must be in [1, 1000], got {count!r}"
+            )
+        nan = float("nan")
+        for _ in range(count):
+            length = self._rng.randint(1, 64)
+            self._outbox.frames.append(bytes(self._rng.getrandbits(8) for _ in range(length)))
+            self._counts["messages_sent"] += 1
+            self._send(
+                self._mav.local_position_ned_encode(
+                    self._time_boot_ms(), nan, nan, nan, nan, nan, nan
+                )
+            )
+
+    # ------------------------------------------------------------------ wire in
+
+    def receive(self, datagram: bytes) -> ReceiveResult:
+        """Parse one datagram and handle every accepted message in it.
+
+        With a signing key, unsigned and wrongly signed frames are dropped and counted;
+        the first one also yields a STATUSTEXT for the sender in ``reply_to_sender``.
+        A frame cut short by the end of the datagram counts as malformed.
+
+        Args:
+            datagram: The bytes of one UDP datagram.
+        """
+        accepted = rejected = malformed = 0
+        try:
+            messages = self._mav.parse_buffer(datagram) or []
+        except mavlink2.MAVError:
+            messages = []
+            malformed += 1
+        if self._mav.buf_len() > 0:
+            malformed += 1
+        # Datagrams are independent: never let a cut-off frame swallow the next one.
+        self._mav.buf = bytearray()
+        self._mav.buf_index = 0
+        self._mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        for msg in messages:
+            msg_type = msg.get_type()
+            if msg_type == "BAD_DATA":
+                if getattr(msg, "reason", "") == "Invalid signature":
+                    rejected += 1
+                else:
+                    malformed += 1
+            elif msg_type.startswith("UNKNOWN"):
+                self._counts["unhandled"] += 1
+            else:
+                accepted += 1
+                self.handle(msg)
+        self._counts["signature_rejected"] += rejected
+        self._counts["malformed"] += malformed
+        reply: tuple[bytes, ...] = ()
+        if rejected and not self._signing_notice_sent:
+            self._signing_notice_sent = True
+            before = len(self._outbox.frames)
+            self._statustext(mavlink2.MAV_SEVERITY_WARNING, SIGNING_NOTICE)
+            reply = tuple(self._outbox.frames[before:])
+            del self._outbox.frames[before:]
+        return ReceiveResult(accepted, rejected, malformed, reply)
+
+    def handle(self, msg: mavlink2.MAVLink_message) -> None:
+        """Act on one decoded, accepted message (replies go to the outbox).
+
+        Args:
+            msg: A message of the v2.0 ardupilotmega dialect.
+        """
+        self._counts["messages_received"] += 1
+        handler = self._HANDLERS.get(msg.get_type())
+        if handler is None:
+            self._counts["unhandled"] += 1
+            return
+        handler(self, msg)
+
+    # ------------------------------------------------------------------ wire out
+
+    def pop_outgoing(self) -> list[bytes]:
+        """Every packed datagram produced since the last call, oldest first."""
+        frames = self._outbox.frames
+        self._outbox.frames = []
+        return frames
+
+    # ------------------------------------------------------------------ time
+
+    def step(self, dt_s: float) -> None:
+        """Advance the vehicle by ``dt_s``: timers, physics, battery, then the streams.
+
+        Args:
+            dt_s: Time step, s, finite and positive.
+
+        Raises:
+            ConfigError: If ``dt_s`` is not finite and positive.
+        """
+        dt = _positive(dt_s, "dt_s")
+        self._time_s += dt
+        if self._config.signing_key is not None:
+            # Keep outgoing signing timestamps moving with (vehicle) time.
+            self._mav.signing.timestamp = max(
+                self._mav.signing.timestamp, self._signing_t0 + int(self._time_s * 100_000)
+            )
+        self._update_timers()
+        self._integrate(dt)
+        if self._armed:
+            self._battery_fraction = max(
+                0.0, self._battery_fraction - dt / self._config.battery_flight_s
+            )
+        self._send_due_streams()
+
+    # ================================================================== internals
+
+    def _update_timers(self) -> None:
+        if not self._was_ready and self.ready:
+            self._was_ready = True
+            self._statustext(mavlink2.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
+            for msg_id in (MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT):
+                self._next_due_s[msg_id] = self._time_s
+        if self._revert is not None and self._time_s >= self._revert[0]:
+            _, back_to, failed = self._revert
+            self._revert = None
+            self._enter_mode(back_to)
+            self._statustext(
+                mavlink2.MAV_SEVERITY_WARNING,
+                f"Mode change to {failed.name} failed: requires position",
+            )
+        if (
+            self._armed
+            and self._phase is _Phase.GROUND
+            and self._auto_disarm_at is not None
+            and self._time_s >= self._auto_disarm_at
+        ):
+            self._statustext(mavlink2.MAV_SEVERITY_INFO, "Disarming: landed (auto disarm)")
+            self._set_armed(False)
+
+    # ---------------------------------------------------------------- physics
+
+    def _integrate(self, dt: float) -> None:
+        if self._phase is _Phase.GROUND:
+            self._accel = np.zeros(3)
+            self._velocity = np.zeros(3)
+            self._position[2] = 0.0
+            return
+        if self._phase is _Phase.FALLING:
+            accel = np.array([0.0, 0.0, GRAVITY_MPS2])
+        else:
+            accel = self._control() + self._push
+        self._position += self._velocity * dt + 0.5 * accel * dt * dt
+        self._velocity += accel * dt
+        self._accel = accel
+        if self._phase is not _Phase.FALLING:
+            self._velocity[:2] = _norm_clamp(self._velocity[:2], self._config.max_speed_mps)
+            self._velocity[2] = min(
+                max(self._velocity[2], -MAX_CLIMB_RATE_MPS), MAX_DESCENT_RATE_MPS
+            )
+        height = -self._position[2]
+        if self._phase is _Phase.TAKEOFF:
+            if self._landed and height > AIRBORNE_HEIGHT_M:
+                self._landed = False
+            if height >= self._takeoff_altitude_m - TAKEOFF_TOLERANCE_M:
+                self._phase = _Phase.FLYING
+                self._landed = False
+                self._hold_d = -self._takeoff_altitude_m
+        if self._position[2] >= 0.0 and self._phase is not _Phase.TAKEOFF:
+            self._touch_down()
+        elif self._phase is _Phase.TAKEOFF and self._position[2] > 0.0:
+            self._position[2] = 0.0
+            self._velocity[2] = min(self._velocity[2], 0.0)
+
+    def _touch_down(self) -> None:
+        was_falling = self._phase is _Phase.FALLING
+        self._position[2] = 0.0
+        self._velocity = np.zeros(3)
+        self._phase = _Phase.GROUND
+        self._landed = True
+        self._target = None
+        self._hold_ne = None
+        self._hold_d = None
+        if was_falling or not self._armed:
+            return
+        if self._mode is CopterMode.LAND:
+            self._statustext(mavlink2.MAV_SEVERITY_INFO, "Land complete: disarming")
+            self._set_armed(False)
+        else:
+            self._auto_disarm_at = self._time_s + self._params["DISARM_DELAY"]
+
+    def _control(self) -> np.ndarray:
+        """The commanded acceleration (NED, m/s²), saturated, before the push."""
+        cfg = self._config
+        if self._phase is _Phase.TAKEOFF:
+            a_h = self._hold_horizontal()
+            # Climb at the takeoff rate, slowing down so as to stop at the altitude.
+            remaining_m = max(0.0, self._takeoff_altitude_m + float(self._position[2]))
+            climb_mps = min(
+                TAKEOFF_CLIMB_RATE_MPS, math.sqrt(2.0 * TAKEOFF_DECEL_MPS2 * remaining_m)
+            )
+            a_z = VELOCITY_GAIN_PER_S * (-climb_mps - self._velocity[2])
+        elif self._mode is CopterMode.LAND:
+            # Like ArduCopter's LAND: the loiter controller holds the horizontal
+            # position (against wind, a push) while it descends.
+            a_h = self._hold_horizontal()
+            a_z = VELOCITY_GAIN_PER_S * (LAND_DESCENT_RATE_MPS - self._velocity[2])
+        elif self._mode is CopterMode.GUIDED and self._active_target() is not None:
+            a_h, a_z = self._track_target()
+        elif self._mode is CopterMode.STABILIZE:
+            # No pilot: level attitude, hover throttle; nothing holds the position.
+            a_h = np.zeros(2)
+            a_z = VELOCITY_GAIN_PER_S * (0.0 - self._velocity[2])
+        else:  # LOITER, BRAKE, GUIDED without a live target: brake and hold.
+            a_h = self._hold_horizontal()
+            a_z = self._hold_vertical()
+        a_h = _norm_clamp(np.asarray(a_h, dtype=np.float64), cfg.max_accel_mps2)
+        a_z = float(min(max(a_z, -cfg.max_accel_mps2), cfg.max_accel_mps2))
+        return np.array([a_h[0], a_h[1], a_z])
+
+    def _active_target(self) -> _Target | None:
+        target = self._target
+        if target is None:
+            return None
+        if self._time_s - target.time_s <= self._params["GUID_TIMEOUT"]:
+            return target
+        # GUID_TIMEOUT: velocity and acceleration targets become zero. A position
+        # target stays; anything else brakes to a hover.
+        if target.kind in (_Kind.POS, _Kind.POS_VEL, _Kind.POS_VEL_ACC):
+            if target.kind is not _Kind.POS:
+                self._target = _Target(
+                    _Kind.POS, target.position_ned_m, np.zeros(3), np.zeros(3), target.time_s
+                )
+            return self._target
+        self._target = None
+        return None
+
+    def _track_target(self) -> tuple[np.ndarray, float]:
+        target = self._active_target()
+        assert target is not None
+        self._hold_ne = None
+        self._hold_d = None
+        kind = target.kind
+        if kind is _Kind.ACC:
+            return target.accel_ned_mps2[:2].copy(), float(target.accel_ned_mps2[2])
+        v_cmd = np.zeros(3)
+        if kind in (_Kind.VEL, _Kind.VEL_ACC, _Kind.POS_VEL, _Kind.POS_VEL_ACC):
+            v_cmd = target.velocity_ned_mps.copy()
+        if kind in (_Kind.POS, _Kind.POS_VEL, _Kind.POS_VEL_ACC):
+            v_cmd = v_cmd + POSITION_GAIN_PER_S * (target.position_ned_m - self._position)
+        v_cmd[:2] = _norm_clamp(v_cmd[:2], self._config.max_speed_mps)
+        v_cmd[2] = min(max(v_cmd[2], -MAX_CLIMB_RATE_MPS), MAX_DESCENT_RATE_MPS)
+        a = VELOCITY_GAIN_PER_S * (v_cmd - self._velocity)
+        if kind in (_Kind.VEL_ACC, _Kind.POS_VEL_ACC):
+            a = a + target.accel_ned_mps2
+        return a[:2], float(a[2])
+
+    def _hold_horizontal(self) -> np.ndarray:
+        v = self._velocity[:2]
+        if self._hold_ne is None:
+            # Hold the stopping point (as ArduCopter's brake/loiter does), so a steady
+            # push cannot keep the vehicle drifting at push / gain for ever.
+            speed = float(np.linalg.norm(v))
+            self._hold_ne = self._position[:2] + v * (speed / (2.0 * self._config.max_accel_mps2))
+        v_cmd = _norm_clamp(
+            POSITION_GAIN_PER_S * (self._hold_ne - self._position[:2]), self._config.max_speed_mps
+        )
+        return VELOCITY_GAIN_PER_S * (v_cmd - v)
+
+    def _hold_vertical(self) -> float:
+        vz = float(self._velocity[2])
+        if self._hold_d is None:
+            if abs(vz) >= HOLD_CAPTURE_SPEED_MPS:
+                return VELOCITY_GAIN_PER_S * (0.0 - vz)
+            self._hold_d = float(self._position[2])
+        vz_cmd = POSITION_GAIN_PER_S * (self._hold_d - float(self._position[2]))
+        vz_cmd = min(max(vz_cmd, -MAX_CLIMB_RATE_MPS), MAX_DESCENT_RATE_MPS)
+        return VELOCITY_GAIN_PER_S * (vz_cmd - vz)
+
+    def _battery_voltage_v(self) -> float:
+        return BATTERY_EMPTY_V + (BATTERY_FULL_V - BATTERY_EMPTY_V) * self._battery_fraction
+
+    # ---------------------------------------------------------------- modes, arming
+
+    def _request_mode(self, number: int) -> int:
+        try:
+            mode = CopterMode(number)
+        except ValueError:
+            self._statustext(
+                mavlink2.MAV_SEVERITY_WARNING, f"Mode change to {number} failed: unknown mode"
+            )
+            return mavlink2.MAV_RESULT_FAILED
+        if mode is self._mode:
+            return mavlink2.MAV_RESULT_ACCEPTED
+        if mode in _MODES_NEEDING_POSITION and not self.ready:
+            # What a real ArduCopter appears to do before its EKF has a position: the
+            # change is acknowledged and shows, then it falls back.
+            back_to = self._revert[1] if self._revert is not None else self._mode
+            self._enter_mode(mode)
+            self._revert = (self._time_s + MODE_REVERT_DELAY_S, back_to, mode)
+            return mavlink2.MAV_RESULT_ACCEPTED
+        self._enter_mode(mode)
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _enter_mode(self, mode: CopterMode) -> None:
+        self._revert = None
+        changed = mode is not self._mode
+        self._mode = mode
+        self._target = None
+        self._hold_ne = None
+        self._hold_d = None
+        if self._phase is _Phase.TAKEOFF and mode is not CopterMode.GUIDED:
+            self._phase = _Phase.FLYING if not self._landed else _Phase.GROUND
+            if self._phase is _Phase.GROUND:
+                self._position[2] = 0.0
+                self._velocity = np.zeros(3)
+        if changed:
+            self._send(self._build(MSG_HEARTBEAT))
+
+    def _set_armed(self, armed: bool) -> None:
+        if armed == self._armed:
+            return
+        self._armed = armed
+        self._auto_disarm_at = self._time_s + self._params["DISARM_DELAY"] if armed else None
+        if not armed and self._phase is not _Phase.GROUND:
+            self._phase = _Phase.FALLING
+            self._target = None
+        self._send(self._build(MSG_HEARTBEAT))
+
+    def _arm(self) -> int:
+        if self._armed:
+            return mavlink2.MAV_RESULT_ACCEPTED
+        if not self.ready:
+            self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, "PreArm: Need Position Estimate")
+            return mavlink2.MAV_RESULT_FAILED
+        if self._mode not in _ARMABLE_MODES:
+            self._statustext(
+                mavlink2.MAV_SEVERITY_CRITICAL, f"Arm: Mode {self._mode.name} not armable"
+            )
+            return mavlink2.MAV_RESULT_FAILED
+        if self._phase is not _Phase.GROUND:
+            self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, "Arm: not landed")
+            return mavlink2.MAV_RESULT_FAILED
+        self._set_armed(True)
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _disarm(self, force: bool) -> int:
+        if not self._armed:
+            return mavlink2.MAV_RESULT_ACCEPTED
+        if not self._landed and not force:
+            self._statustext(mavlink2.MAV_SEVERITY_WARNING, "Disarm: not landed")
+            return mavlink2.MAV_RESULT_FAILED
+        if self._landed:
+            self._phase = _Phase.GROUND
+            self._position[2] = 0.0
+        else:
+            self._statustext(
+                mavlink2.MAV_SEVERITY_CRITICAL, "Forced disarm in flight: motors stopped"
+            )
+        self._set_armed(False)
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _takeoff(self, altitude_m: float) -> int:
+        if not math.isfinite(altitude_m) or altitude_m <= 0.0:
+            self._statustext(mavlink2.MAV_SEVERITY_WARNING, "Takeoff: altitude must be positive")
+            return mavlink2.MAV_RESULT_DENIED
+        reason = None
+        if self._mode is not CopterMode.GUIDED:
+            reason = f"Takeoff: not in GUIDED (mode {self._mode.name})"
+        elif not self._armed:
+            reason = "Takeoff: not armed"
+        elif self._phase is not _Phase.GROUND:
+            reason = "Takeoff: already flying"
+        if reason is not None:
+            self._statustext(mavlink2.MAV_SEVERITY_WARNING, reason)
+            return mavlink2.MAV_RESULT_FAILED
+        self._phase = _Phase.TAKEOFF
+        self._takeoff_altitude_m = altitude_m
+        self._auto_disarm_at = None
+        self._target = None
+        self._hold_ne = None
+        self._hold_d = None
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    # ---------------------------------------------------------------- handlers
+
+    def _targets_me(self, target_system: int, target_component: int | None = None) -> bool:
+        ok = target_system in (0, self.sysid) and (
+            target_component is None or target_component in (0, self._config.compid)
+        )
+        if not ok:
+            self._counts["wrong_target"] += 1
+        return ok
+
+    def _on_heartbeat(self, msg: Any) -> None:
+        if msg.type == mavlink2.MAV_TYPE_GCS:
+            self._counts["gcs_heartbeats"] += 1
+
+    def _on_command_long(self, msg: Any) -> None:
+        if not self._targets_me(msg.target_system, msg.target_component):
+            return
+        params = (
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.param5,
+            msg.param6,
+            msg.param7,
+        )
+        self._command(msg, msg.command, tuple(float(p) for p in params), int(msg.confirmation))
+
+    def _on_command_int(self, msg: Any) -> None:
+        if not self._targets_me(msg.target_system, msg.target_component):
+            return
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+        self._command(msg, msg.command, tuple(float(p) for p in params), 0)
+
+    def _command(
+        self, msg: Any, command: int, params: tuple[float, ...], confirmation: int
+    ) -> None:
+        self._counts["commands"] += 1
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        key = (src[0], src[1], command)
+        cached = self._recent_commands.get(key)
+        if (
+            confirmation > 0
+            and cached is not None
+            and _same_params(cached.params, params)
+            and self._time_s - cached.time_s <= COMMAND_CACHE_S
+        ):
+            result = cached.result  # a retry: answer again, do not act again
+        else:
+            result = self._execute(command, params)
+            if command in _STATEFUL_COMMANDS:
+                self._recent_commands[key] = _RecentCommand(params, result, self._time_s)
+        self._send(
+            self._mav.command_ack_encode(
+                command, result, 0, 0, target_system=src[0], target_component=src[1]
+            )
+        )
+
+    def _execute(self, command: int, p: tuple[float, ...]) -> int:
+        if command == mavlink2.MAV_CMD_DO_SET_MODE:
+            if (
+                not _finite(p[0], p[1])
+                or not int(p[0]) & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            ):
+                return mavlink2.MAV_RESULT_DENIED
+            if p[1] != int(p[1]):
+                return mavlink2.MAV_RESULT_DENIED
+            return self._request_mode(int(p[1]))
+        if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                return self._arm()
+            if p[0] == 0.0:
+                return self._disarm(force=p[1] == FORCE_DISARM_MAGIC)
+            return mavlink2.MAV_RESULT_DENIED
+        if command == mavlink2.MAV_CMD_NAV_TAKEOFF:
+            return self._takeoff(p[6])
+        if command == mavlink2.MAV_CMD_NAV_LAND:
+            return self._request_mode(CopterMode.LAND)
+        if command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._cmd_message_interval(p[0], p[1])
+        if command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            if not _finite(p[0]) or p[0] != int(p[0]):
+                return mavlink2.MAV_RESULT_DENIED
+            msg = self._build(int(p[0])) if int(p[0]) in _REQUESTABLE else None
+            if msg is None:
+                return mavlink2.MAV_RESULT_FAILED
+            self._send(msg)
+            return mavlink2.MAV_RESULT_ACCEPTED
+        if command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._send(self._build(MSG_AUTOPILOT_VERSION))
+            return mavlink2.MAV_RESULT_ACCEPTED
+        if command == mavlink2.MAV_CMD_GET_HOME_POSITION:
+            msg = self._build(MSG_HOME_POSITION)
+            if msg is None:
+                return mavlink2.MAV_RESULT_FAILED
+            self._send(msg)
+            return mavlink2.MAV_RESULT_ACCEPTED
+        return mavlink2.MAV_RESULT_UNSUPPORTED
+
+    def _cmd_message_interval(self, msg_id_f: float, interval_us: float) -> int:
+        if not _finite(msg_id_f, interval_us) or msg_id_f != int(msg_id_f):
+            return mavlink2.MAV_RESULT_DENIED
+        msg_id = int(msg_id_f)
+        if msg_id not in DEFAULT_STREAM_RATES_HZ:
+            return mavlink2.MAV_RESULT_FAILED
+        if interval_us == -1.0:
+            self._intervals_s[msg_id] = None
+        elif interval_us == 0.0:
+            self._restore_default_interval(msg_id)
+        elif interval_us > 0.0:
+            self._intervals_s[msg_id] = interval_us * 1e-6
+            self._next_due_s[msg_id] = self._time_s
+        else:
+            return mavlink2.MAV_RESULT_DENIED
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _restore_default_interval(self, msg_id: int) -> None:
+        """Restore the default rate of ``msg_id``."""
+        rate_hz = DEFAULT_STREAM_RATES_HZ[msg_id]
+        self._intervals_s[msg_id] = 1.0 / rate_hz if rate_hz > 0.0 else None
+        self._next_due_s[msg_id] = self._time_s
+
+    def _on_set_mode(self, msg: Any) -> None:
+        if not self._targets_me(msg.target_system):
+            return
+        if not msg.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            result = mavlink2.MAV_RESULT_DENIED
+        else:
+            result = self._request_mode(int(msg.custom_mode))
+        self._send(
+            self._mav.command_ack_encode(
+                mavlink2.MAVLINK_MSG_ID_SET_MODE,
+                result,
+                0,
+                0,
+                target_system=msg.get_srcSystem(),
+                target_component=msg.get_srcComponent(),
+            )
+        )
+
+    def _on_setpoint(self, msg: Any) -> None:
+        if not self._targets_me(msg.target_system, msg.target_component):
+            return
+        mask = int(msg.type_mask)
+        use = (mask & _MASK_POS == 0, mask & _MASK_VEL == 0, mask & _MASK_ACC == 0)
+        partial = any(
+            group not in (0, full)
+            for group, full in (
+                (mask & _MASK_POS, _MASK_POS),
+                (mask & _MASK_VEL, _MASK_VEL),
+                (mask & _MASK_ACC, _MASK_ACC),
+            )
+        )
+        kind = None if partial or mask & _MASK_FORCE else _KINDS_BY_USE.get(use)
+        if kind is None or msg.coordinate_frame != mavlink2.MAV_FRAME_LOCAL_NED:
+            self._counts["setpoints_unsupported"] += 1
+            return
+        pos = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
+        acc = np.array([msg.afx, msg.afy, msg.afz], dtype=np.float64)
+        used = [v for v, u in zip((pos, vel, acc), use, strict=True) if u]
+        yaw_used = [
+            float(value)
+            for value, bit in ((msg.yaw, _MASK_YAW), (msg.yaw_rate, _MASK_YAW_RATE))
+            if not mask & bit
+        ]
+        if not all(np.all(np.isfinite(v)) for v in used) or not _finite(*yaw_used):
+            self._counts["nonfinite_dropped"] += 1
+            return
+        if self._mode is not CopterMode.GUIDED:
+            self._counts["setpoints_ignored_mode"] += 1
+            return
+        if self._phase is _Phase.TAKEOFF:
+            self._counts["setpoints_ignored_takeoff"] += 1
+            return
+        self._target = _Target(kind, pos, vel, acc, self._time_s)
+        self._counts["setpoints_accepted"] += 1
+
+    def _on_vision(self, msg: Any) -> None:
+        if not _finite(msg.x, msg.y, msg.z, msg.roll, msg.pitch, msg.yaw):
+            self._counts["nonfinite_dropped"] += 1
+            return
+        self._counts["vision_position_estimates"] += 1
+
+    def _on_odometry(self, msg: Any) -> None:
+        if not _finite(msg.x, msg.y, msg.z, *msg.q):
+            self._counts["nonfinite_dropped"] += 1
+            return
+        self._counts["odometry"] += 1
+
+    def _on_gps_origin(self, msg: Any) -> None:
+        if not self._targets_me(msg.target_system):
+            return
+        # The simulated vehicle has its own (GPS) origin; it only records the request.
+        self._counts["gps_global_origins"] += 1
+
+    def _on_param_request_list(self, msg: Any) -> None:
+        if not self._targets_me(msg.target_system, msg.target_component):
+            return
+        for index in range(len(_PARAM_DEFAULTS)):
+            self._send_param(index)
+
+    def _on_param_request_read(self, msg: Any) -> None:
+        if not self._targets_me(msg.target_system, msg.target_component):
+            return
+        names = [name for name, _ in _PARAM_DEFAULTS]
+        index = int(msg.param_index)
+        if index < 0:
+            name = _text(msg.param_id)
+            index = names.index(name) if name in names else -1
+        if 0 <= index < len(names):
+            self._send_param(index)
+
+    def _on_param_set(self, msg: Any) -> None:
+        if not self._targets_me(msg.target_system, msg.target_component):
+            return
+        names = [name for name, _ in _PARAM_DEFAULTS]
+        name = _text(msg.param_id)
+        if name not in names:
+            return  # like ArduPilot: an unknown parameter gets no answer
+        value = float(msg.param_value)
+        if name != "SYSID_THISMAV" and math.isfinite(value) and value >= 0.0:
+            self._params[name] = value
+        self._send_param(names.index(name))
+
+    def _on_timesync(self, msg: Any) -> None:
+        if msg.tc1 == 0:
+            now_ns = int(self._time_s * 1e9)
+            self._send(self._mav.timesync_encode(now_ns, msg.ts1))
+
+    _HANDLERS: ClassVar[dict[str, Callable[[SimVehicle, Any], None]]] = {
+        "HEARTBEAT": _on_heartbeat,
+        "COMMAND_LONG": _on_command_long,
+        "COMMAND_INT": _on_command_int,
+        "SET_MODE": _on_set_mode,
+        "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint,
+        "VISION_POSITION_ESTIMATE": _on_vision,
+        "ODOMETRY": _on_odometry,
+        "SET_GPS_GLOBAL_ORIGIN": _on_gps_origin,
+        "PARAM_REQUEST_LIST": _on_param_request_list,
+        "PARAM_REQUEST_READ": _on_param_request_read,
+        "PARAM_SET": _on_param_set,
+        "TIMESYNC": _on_timesync,
+    }
+
+    # ---------------------------------------------------------------- messages
+
+    def _send(self, msg: Any) -> None:
+        self._mav.send(msg)
+        self._counts["messages_sent"] += 1
+
+    def _statustext(self, severity: int, text: str) -> None:
+        self._send(self._mav.statustext_encode(severity, text.encode("ascii")[:50]))
+
+    def _send_param(self, index: int) -> None:
+        name, _ = _PARAM_DEFAULTS[index]
+        self._send(
+            self._mav.param_value_encode(
+                name.encode("ascii"),
+                self._params[name],
+                mavlink2.MAV_PARAM_TYPE_REAL32,
+                len(_PARAM_DEFAULTS),
+                index,
+            )
+        )
+
+    def _send_due_streams(self) -> None:
+        for msg_id, interval in self._intervals_s.items():
+            if interval is None or self._time_s < self._next_due_s[msg_id]:
+                continue
+            due = self._next_due_s[msg_id] + interval
+            # Fell behind by more than an interval (a slow loop): restart, no burst.
+            self._next_due_s[msg_id] = due if due > self._time_s else self._time_s + interval
+            if msg_id == MSG_LOCAL_POSITION_NED and not self._pose_stream:
+                continue
+            msg = self._build(msg_id)
+            if msg is not None:
+                self._send(msg)
+
+    def _time_boot_ms(self) -> int:
+        return round(self._time_s * 1000.0) & 0xFFFFFFFF
+
+    def _lat_lon_e7(self, north_m: float, east_m: float) -> tuple[int, int]:
+        lat0 = self._config.origin_lat_deg
+        lat = lat0 + math.degrees(north_m / EARTH_RADIUS_M)
+        lon = self._config.origin_lon_deg + math.degrees(
+            east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0)))
+        )
+        return round(lat * 1e7), round(lon * 1e7)
+
+    def _system_status(self) -> int:
+        if self._phase is _Phase.FALLING:
+            return mavlink2.MAV_STATE_CRITICAL
+        if self._armed:
+            if self._battery_fraction < BATTERY_CRITICAL_FRACTION:
+                return mavlink2.MAV_STATE_CRITICAL
+            return mavlink2.MAV_STATE_ACTIVE
+        return mavlink2.MAV_STATE_STANDBY
+
+    def _landed_state(self) -> int:
+        if self._phase is _Phase.TAKEOFF:
+            return mavlink2.MAV_LANDED_STATE_TAKEOFF
+        if self._landed:
+            return mavlink2.MAV_LANDED_STATE_ON_GROUND
+        if self._mode is CopterMode.LAND:
+            return mavlink2.MAV_LANDED_STATE_LANDING
+        return mavlink2.MAV_LANDED_STATE_IN_AIR
+
+    def _build(self, msg_id: int) -> Any:
+        """The message ``msg_id`` as of now, or None if the vehicle cannot send it."""
+        mav = self._mav
+        t_ms = self._time_boot_ms()
+        p, v = self._position, self._velocity
+        if msg_id == MSG_HEARTBEAT:
+            base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
+                mavlink2.MAV_MODE_FLAG_SAFETY_ARMED if self._armed else 0
+            )
+            return mav.heartbeat_encode(
+                mavlink2.MAV_TYPE_QUADROTOR,
+                mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                base_mode,
+                int(self._mode),
+                self._system_status(),
+            )
+        if msg_id == MSG_SYS_STATUS:
+            health = _SENSORS_PRESENT if self.ready else _SENSORS_PRESENT & ~_SENSORS_NEED_POSITION
+            current_ca = 1500 if self._armed else 50
+            return mav.sys_status_encode(
+                _SENSORS_PRESENT,
+                _SENSORS_PRESENT,
+                health,
+                100,
+                round(self._battery_voltage_v() * 1000.0),
+                current_ca,
+                round(self._battery_fraction * 100.0),
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        if msg_id == MSG_BATTERY_STATUS:
+            cell_mv = round(self._battery_voltage_v() * 1000.0 / BATTERY_CELLS)
+            voltages = [cell_mv] * BATTERY_CELLS + [65535] * (10 - BATTERY_CELLS)
+            return mav.battery_status_encode(
+                0,
+                mavlink2.MAV_BATTERY_FUNCTION_ALL,
+                mavlink2.MAV_BATTERY_TYPE_LIPO,
+                32767,
+                voltages,
+                1500 if self._armed else 50,
+                -1,
+                -1,
+                round(self._battery_fraction * 100.0),
+            )
+        if msg_id == MSG_EKF_STATUS_REPORT:
+            variance = 0.05 if self.ready else 1.0
+            flags = _EKF_FLAGS_READY if self.ready else _EKF_FLAGS_BOOTING
+            return mav.ekf_status_report_encode(flags, variance, variance, 0.05, 0.05, 0.0)
+        if msg_id == MSG_EXTENDED_SYS_STATE:
+            return mav.extended_sys_state_encode(
+                mavlink2.MAV_VTOL_STATE_UNDEFINED, self._landed_state()
+            )
+        if msg_id == MSG_ATTITUDE:
+            roll = math.atan2(float(self._accel[1]), GRAVITY_MPS2)
+            pitch = -math.atan2(float(self._accel[0]), GRAVITY_MPS2)
+            return mav.attitude_encode(t_ms, roll, pitch, 0.0, 0.0, 0.0, 0.0)
+        if not self.ready:
+            return None  # nothing below exists without a position estimate
+        if msg_id == MSG_LOCAL_POSITION_NED:
+            return mav.local_position_ned_encode(t_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+        if msg_id == MSG_GLOBAL_POSITION_INT:
+            lat, lon = self._lat_lon_e7(p[0], p[1])
+            return mav.global_position_int_encode(
+                t_ms,
+                lat,
+                lon,
+                round((self._config.origin_alt_m - p[2]) * 1000.0),
+                round(-p[2] * 1000.0),
+                round(v[0] * 100.0),
+                round(v[1] * 100.0),
+                round(v[2] * 100.0),
+                0,
+            )
+        if msg_id == MSG_HOME_POSITION:
+            start = self._config.start_position_ned_m
+            lat, lon = self._lat_lon_e7(start[0], start[1])
+            return mav.home_position_encode(
+                lat,
+                lon,
+                round(self._config.origin_alt_m * 1000.0),
+                start[0],
+                start[1],
+                start[2],
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+                0.0,
+                0.0,
+            )
+        if msg_id == MSG_GPS_GLOBAL_ORIGIN:
+            lat, lon = self._lat_lon_e7(0.0, 0.0)
+            return mav.gps_global_origin_encode(lat, lon, round(self._config.origin_alt_m * 1000.0))
+        if msg_id == MSG_AUTOPILOT_VERSION:
+            return mav.autopilot_version_encode(
+                _CAPABILITIES,
+                _FLIGHT_SW_VERSION,
+                0,
+                0,
+                0,
+                [0] * 8,
+                [0] * 8,
+                [0] * 8,
+                0,
+                0,
+                self.sysid,
+            )
+        return None
+
+
+_STATEFUL_COMMANDS = frozenset(
+    {
+        mavlink2.MAV_CMD_DO_SET_MODE,
+        mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+        mavlink2.MAV_CMD_NAV_TAKEOFF,
+        mavlink2.MAV_CMD_NAV_LAND,
+    }
+)
+_REQUESTABLE = frozenset(DEFAULT_STREAM_RATES_HZ) | {MSG_AUTOPILOT_VERSION}
+
+
+def _tuple3(values: np.ndarray) -> tuple[float, float, float]:
+    return (float(values[0]), float(values[1]), float(values[2]))
+
+
+# ====================================================================== the fleet
+
+Address = tuple[str, int]
+_T = TypeVar("_T")
+
+
+@dataclass(frozen=True, slots=True)
+class LinkCounts:
+    """What one vehicle's UDP endpoint did.
+
+    Attributes:
+        datagrams_in: Datagrams received (also those dropped while cut).
+        datagrams_out: Datagrams sent (to the peer and the fixed outputs).
+        dropped_while_cut: Datagrams dropped in either direction while cut.
+        socket_errors: Failed sends or receives (e.g. ICMP port unreachable).
+    """
+
+    datagrams_in: int = 0
+    datagrams_out: int = 0
+    dropped_while_cut: int = 0
+    socket_errors: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class FleetVehicleState:
+    """One vehicle of a running fleet: its link and its state.
+
+    Attributes:
+        sysid: MAVLink system id.
+        port: Local UDP port on 127.0.0.1.
+        peer: Address replies go to (last sender of an accepted message), or None.
+        outputs: Fixed addresses every datagram also goes to.
+        link_cut: Whether traffic is being dropped both ways.
+        link: Endpoint counters.
+        vehicle: The vehicle's own state.
+    """
+
+    sysid: int
+    port: int
+    peer: Address | None
+    outputs: tuple[Address, ...]
+    link_cut: bool
+    link: LinkCounts
+    vehicle: VehicleState
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready form: the vehicle's fields flattened in, plus the link's."""
+        out = self.vehicle.as_dict()
+        out.update(
+            port=self.port,
+            peer=None if self.peer is None else f"{self.peer[0]}:{self.peer[1]}",
+            outputs=[f"{host}:{port}" for host, port in self.outputs],
+            link_cut=self.link_cut,
+            link=asdict(self.link),
+        )
+        return out
+
+
+_LINK_NAMES: tuple[str, ...] = tuple(LinkCounts.__dataclass_fields__)
+
+
+@dataclass(slots=True)
+class _Endpoint:
+    vehicle: SimVehicle
+    sock: socket.socket
+    outputs: tuple[Address, ...]
+    peer: Address | None = None
+    cut: bool = False
+    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_LINK_NAMES, 0))
+
+    def send(self, data: bytes, address: Address) -> None:
+        try:
+            self.sock.sendto(data, address)
+            self.counts["datagrams_out"] += 1
+        except OSError:
+            self.counts["socket_errors"] += 1
+
+    def flush(self) -> None:
+        frames = self.vehicle.pop_outgoing()
+        if not frames:
+            return
+        if self.cut:
+            self.counts["dropped_while_cut"] += len(frames)
+            return
+        destinations = ([self.peer] if self.peer is not None else []) + [
+            out for out in self.outputs if out != self.peer
+        ]
+        for data in frames:
+            for address in destinations:
+                self.send(data, address)
+
+    def state(self) -> FleetVehicleState:
+        return FleetVehicleState(
+            sysid=self.vehicle.sysid,
+            port=self.sock.getsockname()[1],
+            peer=self.peer,
+            outputs=self.outputs,
+            link_cut=self.cut,
+            link=LinkCounts(**self.counts),
+            vehicle=self.vehicle.snapshot(),
+        )
+
+
+_MAX_DATAGRAMS_PER_WAKE = 256
+
+
+class SimFleet:
+    """N simulated vehicles, each on its own UDP socket, stepped by one loop thread.
+
+    Vehicle i binds 127.0.0.1:(base_port + i) (an ephemeral port each if base_port is
+    0). It sends everything to the peer that last sent it an accepted message (so a
+    client connects with ``udpout:127.0.0.1:PORT`` and speaks first, e.g. a heartbeat)
+    and to its fixed outputs. Every public method is safe to call from any thread.
+
+    Args:
+        configs: One config per vehicle; sysids must be distinct.
+        base_port: First UDP port, or 0 for ephemeral ports.
+        outputs: Fixed output addresses: none, one shared by every vehicle, or one
+            per vehicle (in the order of ``configs``).
+        physics_rate_hz: Rate of the physics step (and the finest message rate).
+        seed: Seed of the garbage generator (vehicle i uses seed + sysid).
+        clock: Monotonic clock in seconds that paces the loop.
+
+    Raises:
+        ConfigError: On duplicate sysids, a bad port, a wrong number of outputs or a
+            non-positive rate.
+    """
+
+    def __init__(
+        self,
+        configs: Sequence[VehicleConfig],
+        *,
+        base_port: int = 14560,
+        outputs: Sequence[Address] = (),
+        physics_rate_hz: float = 100.0,
+        seed: int = 0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not configs:
+            raise ConfigError(ARGUMENTS_SOURCE, "vehicles", "need at least one vehicle")
+        sysids = [c.sysid for c in configs]
+        if len(set(sysids)) != len(sysids):
+            raise ConfigError(ARGUMENTS_SOURCE, "first_sysid", f"duplicate sysids {sysids}")
+        if isinstance(base_port, bool) or not isinstance(base_port, int):
+            raise ConfigError(ARGUMENTS_SOURCE, "base_port", "must be an integer")
+        if base_port != 0 and not 1024 <= base_port <= 65535 - len(configs) + 1:
+            raise ConfigError(ARGUMENTS_SOURCE, "base_port", f"out of range: {base_port}")
+        if len(outputs) not in (0, 1, len(configs)):
+            raise ConfigError(
+                ARGUMENTS_SOURCE, "out", f"give 0, 1 or {len(configs)} outputs, got {len(outputs)}"
+            )
+        self._configs = tuple(configs)
+        self._base_port = base_port
+        self._outputs = tuple((str(h), int(p)) for h, p in outputs)
+        self._dt_s = 1.0 / _positive(physics_rate_hz, "physics_rate_hz")
+        self._seed = seed
+        self._clock = clock
+        self._endpoints: tuple[_Endpoint, ...] = ()
+        self._by_sysid: dict[int, _Endpoint] = {}
+        self._calls: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Bind every socket and start the loop thread.
+
+        Raises:
+            OSError: If a port cannot be bound (nothing is left open then).
+            SimVehicleError: If the fleet was already started.
+        """
+        if self._thread is not None:
+            raise SimVehicleError("fleet already started")
+        endpoints: list[_Endpoint] = []
+        try:
+            for i, config in enumerate(self._configs):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                endpoints.append(
+                    _Endpoint(SimVehicle(config, seed=self._seed + config.sysid), sock, ())
+                )
+                port = 0 if self._base_port == 0 else self._base_port + i
+                sock.bind(("127.0.0.1", port))
+                sock.setblocking(False)
+                if len(self._outputs) == 1:
+                    endpoints[-1].outputs = self._outputs
+                elif self._outputs:
+                    endpoints[-1].outputs = (self._outputs[i],)
+        except OSError:
+            for endpoint in endpoints:
+                endpoint.sock.close()
+            raise
+        self._endpoints = tuple(endpoints)
+        self._by_sysid = {e.vehicle.sysid: e for e in endpoints}
+        self._thread = threading.Thread(target=self._run, name="sim-fleet", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the loop thread and close every socket (idempotent)."""
+        self._stop.set()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=5.0)
+        for endpoint in self._endpoints:
+            endpoint.sock.close()
+
+    def __enter__(self) -> SimFleet:
+        self.start()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        """Whether the loop thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def error(self) -> BaseException | None:
+        """The exception that ended the loop thread, if one did."""
+        return self._error
+
+    @property
+    def addresses(self) -> tuple[tuple[int, Address], ...]:
+        """(sysid, (host, port)) of every vehicle, in order (after :meth:`start`)."""
+        return tuple((e.vehicle.sysid, e.sock.getsockname()) for e in self._endpoints)
+
+    # ------------------------------------------------------------------ faults, state
+
+    def state(self) -> tuple[FleetVehicleState, ...]:
+        """A snapshot of every vehicle and its link, in order."""
+        return self._call(lambda: tuple(e.state() for e in self._endpoints))
+
+    def cut(self, sysid: int) -> None:
+        """Drop all traffic of vehicle ``sysid`` both ways (link loss)."""
+        endpoint = self._endpoint(sysid)
+        self._call(lambda: setattr(endpoint, "cut", True))
+
+    def restore(self, sysid: int) -> None:
+        """Undo :meth:`cut`."""
+        endpoint = self._endpoint(sysid)
+        self._call(lambda: setattr(endpoint, "cut", False))
+
+    def pose_off(self, sysid: int) -> None:
+        """Stop LOCAL_POSITION_NED of vehicle ``sysid`` (heartbeats go on)."""
+        endpoint = self._endpoint(sysid)
+        self._call(lambda: endpoint.vehicle.set_pose_stream(False))
+
+    def pose_on(self, sysid: int) -> None:
+        """Resume LOCAL_POSITION_NED of vehicle ``sysid``."""
+        endpoint = self._endpoint(sysid)
+        self._call(lambda: endpoint.vehicle.set_pose_stream(True))
+
+    def set_battery(self, sysid: int, fraction: float) -> None:
+        """Set the remaining charge (in [0, 1]) of vehicle ``sysid``."""
+        endpoint = self._endpoint(sysid)
+        self._call(lambda: endpoint.vehicle.set_battery_fraction(fraction))
+
+    def push(self, sysid: int, accel_ned_mps2: Sequence[float]) -> None:
+        """Set a constant disturbance acceleration (NED, m/s²) on vehicle ``sysid``."""
+        endpoint = self._endpoint(sysid)
+        accel = tuple(accel_ned_mps2)
+        self._call(lambda: endpoint.vehicle.set_push(accel))
+
+    def garbage(self, sysid: int, count: int) -> None:
+        """Send ``count`` random datagrams and ``count`` NaN LOCAL_POSITION_NED to the peer."""
+        endpoint = self._endpoint(sysid)
+        self._call(lambda: endpoint.vehicle.queue_garbage(count))
+
+    # ------------------------------------------------------------------ internals
+
+    def _endpoint(self, sysid: int) -> _Endpoint:
+        endpoint = self._by_sysid.get(sysid)
+        if endpoint is None:
+            known = sorted(self._by_sysid) or [c.sysid for c in self._configs]
+            raise ConfigError(ARGUMENTS_SOURCE, "sysid", f"no vehicle {sysid!r} (have {known})")
+        return endpoint
+
+    def _call(self, fn: Callable[[], _T], timeout_s: float = 5.0) -> _T:
+        if threading.current_thread() is self._thread:
+            return fn()
+        if not self.running:
+            raise SimVehicleError("fleet is not running") from self._error
+        future: Future[_T] = Future()
+        self._calls.put((fn, future))
+        try:
+            return future.result(timeout=timeout_s)
+        except TimeoutError as e:
+            raise SimVehicleError("fleet loop did not answer") from e
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as e:  # kept in .error and reported, never swallowed
+            self._error = e
+            print(f"sim fleet loop died: {e!r}", file=sys.stderr, flush=True)
+        finally:
+            while True:
+                try:
+                    _, future = self._calls.get_nowait()
+                except queue.Empty:
+                    break
+                future.set_exception(SimVehicleError("fleet stopped"))
+
+    def _loop(self) -> None:
+        socks = {e.sock.fileno(): e for e in self._endpoints}
+        next_step = self._clock()
+        while not self._stop.is_set():
+            timeout = min(max(0.0, next_step - self._clock()), self._dt_s)
+            readable, _, _ = select.select(list(socks), [], [], timeout)
+            for fd in readable:
+                self._drain(socks[fd])
+            self._run_calls()
+            now = self._clock()
+            steps = 0
+            while now >= next_step and steps < 10:
+                for endpoint in self._endpoints:
+                    endpoint.vehicle.step(self._dt_s)
+                next_step += self._dt_s
+                steps += 1
+            if now - next_step > 0.1:
+                next_step = now  # far behind (a stalled machine): drop time, do not burst
+            for endpoint in self._endpoints:
+                endpoint.flush()
+
+    def _drain(self, endpoint: _Endpoint) -> None:
+        for _ in range(_MAX_DATAGRAMS_PER_WAKE):
+            try:
+                data, address = endpoint.sock.recvfrom(65535)
+            except BlockingIOError:
+                return
+            except OSError:
+                endpoint.counts["socket_errors"] += 1
+                continue
+            endpoint.counts["datagrams_in"] += 1
+            if endpoint.cut:
+                endpoint.counts["dropped_while_cut"] += 1
+                continue
+            result = endpoint.vehicle.receive(data)
+            if result.accepted:
+                endpoint.peer = (address[0], address[1])
+            for reply in result.reply_to_sender:
+                endpoint.send(reply, (address[0], address[1]))
+            endpoint.flush()
+
+    def _run_calls(self) -> None:
+        while True:
+            try:
+                fn, future = self._calls.get_nowait()
+            except queue.Empty:
+                return
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(fn())
+            except Exception as e:  # handed to the caller, who re-raises it
+                future.set_exception(e)
+
+
+__all__ = [
+    "DEFAULT_STREAM_RATES_HZ",
+    "FORCE_DISARM_MAGIC",
+    "GUID_TIMEOUT_S",
+    "MODE_REVERT_DELAY_S",
+    "TYPE_MASK_ACCEL",
+    "TYPE_MASK_POSITION",
+    "TYPE_MASK_VELOCITY",
+    "TYPE_MASK_VELOCITY_ACCEL",
+    "CopterMode",
+    "FleetVehicleState",
+    "LinkCounts",
+    "ReceiveResult",
+    "SimFleet",
+    "SimVehicle",
+    "SimVehicleError",
+    "VehicleConfig",
+    "VehicleCounts",
+    "VehicleState",
+    "signing_timestamp_now",
+]

@@ -1,0 +1,327 @@
+"""A separate process that flies simulated MAVLink vehicles: ``python -m sim.sitl``.
+
+On start it prints one line per vehicle, ``vehicle SYSID udp:127.0.0.1:PORT``, then
+``ready`` (flushed), and from then on reads fault-injection commands from stdin, one per
+line, answering each with one line on stdout that starts with ``ok`` or ``error``:
+
+=============================  ===================================================
+``cut SYSID``                  drop all traffic of the vehicle both ways (link loss)
+``restore SYSID``              undo ``cut``
+``pose-off SYSID``             stop LOCAL_POSITION_NED only (heartbeats go on)
+``pose-on SYSID``              resume LOCAL_POSITION_NED
+``battery SYSID FRACTION``     set the remaining charge, FRACTION in [0, 1]
+``push SYSID AN AE AD``        constant disturbance acceleration, NED, m/s²
+``garbage SYSID COUNT``        send COUNT random datagrams and COUNT NaN poses
+``state``                      ``ok state {json}``: every vehicle's state, one line
+``quit``                       ``ok quit``, then exit 0
+=============================  ===================================================
+
+Successful answers echo the command (``ok cut 1``, ``ok push 2 0.5 0 0``); failures
+say why (``error unknown vehicle 9``). End of stdin is not a quit (a parent may close
+it): the process then runs until ``quit`` arrives, SIGTERM or SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from types import FrameType
+from typing import Any, TextIO
+
+from groundstation.errors import ConfigError
+from sim.mavlink_vehicle import ARGUMENTS_SOURCE, SimFleet, SimVehicleError, VehicleConfig
+
+GRID_SPACING_M = 2.0
+
+
+def grid_positions_ned(count: int, spacing_m: float = GRID_SPACING_M) -> list[tuple[float, float]]:
+    """Start positions (north, east) of ``count`` vehicles on a square grid.
+
+    Args:
+        count: Number of vehicles.
+        spacing_m: Distance between neighbours, m.
+    """
+    columns = max(1, math.ceil(math.sqrt(count)))
+    return [(spacing_m * (i // columns), spacing_m * (i % columns)) for i in range(count)]
+
+
+def parse_positions_ned(text: str, count: int) -> list[tuple[float, float]]:
+    """Parse ``"n,e;n,e;..."`` into ``count`` (north, east) pairs in metres.
+
+    Raises:
+        ConfigError: On a malformed list, a non-finite number or the wrong count.
+    """
+    positions: list[tuple[float, float]] = []
+    for item in text.split(";"):
+        parts = item.split(",")
+        try:
+            north, east = (float(p) for p in parts)
+        except ValueError as e:
+            raise ConfigError(
+                ARGUMENTS_SOURCE, "positions_ned", f"expected 'n,e', got {item!r}"
+            ) from e
+        if not (math.isfinite(north) and math.isfinite(east)):
+            raise ConfigError(ARGUMENTS_SOURCE, "positions_ned", f"not finite: {item!r}")
+        positions.append((north, east))
+    if len(positions) != count:
+        raise ConfigError(
+            ARGUMENTS_SOURCE, "positions_ned", f"{len(positions)} positions for {count} vehicles"
+        )
+    return positions
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """Parse ``HOST:PORT``.
+
+    Raises:
+        ConfigError: If it is not a host and a port in 1..65535.
+    """
+    host, sep, port_text = text.rpartition(":")
+    try:
+        port = int(port_text)
+    except ValueError:
+        port = -1
+    if not sep or not host or not 1 <= port <= 65535:
+        raise ConfigError(ARGUMENTS_SOURCE, "out", f"expected HOST:PORT, got {text!r}")
+    return host, port
+
+
+def parse_signing_key(text: str) -> bytes:
+    """Parse a 64-hex-digit (32-byte) MAVLink 2 signing key.
+
+    Raises:
+        ConfigError: If it is not 64 hex digits.
+    """
+    try:
+        key = bytes.fromhex(text)
+    except ValueError as e:
+        raise ConfigError(ARGUMENTS_SOURCE, "signing_key", "must be 64 hex digits") from e
+    if len(key) != 32:
+        raise ConfigError(ARGUMENTS_SOURCE, "signing_key", "must be 64 hex digits")
+    return key
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m sim.sitl``."""
+    parser = argparse.ArgumentParser(
+        prog="sim.sitl",
+        description="Simulated ArduCopter-like vehicles speaking MAVLink 2 over UDP.",
+    )
+    parser.add_argument("--vehicles", type=int, required=True, help="number of vehicles")
+    parser.add_argument(
+        "--base-port", type=int, default=14560, help="UDP port of the first vehicle (0: any)"
+    )
+    parser.add_argument("--first-sysid", type=int, default=1, help="sysid of the first vehicle")
+    parser.add_argument(
+        "--positions-ned",
+        default=None,
+        help="start positions 'n,e;n,e;...' in m (default: a 2 m grid)",
+    )
+    parser.add_argument(
+        "--ready-after", type=float, default=2.0, help="s until the estimator has a position"
+    )
+    parser.add_argument("--signing-key", default=None, help="MAVLink 2 signing key, 64 hex")
+    parser.add_argument(
+        "--out",
+        action="append",
+        default=[],
+        metavar="HOST:PORT",
+        help="fixed output address: once for all vehicles, or once per vehicle",
+    )
+    parser.add_argument(
+        "--battery-flight-s", type=float, default=600.0, help="s of armed time per battery"
+    )
+    parser.add_argument("--max-accel", type=float, default=3.0, help="m/s², horizontal")
+    parser.add_argument("--max-speed", type=float, default=5.0, help="m/s, horizontal")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the garbage generator")
+    return parser
+
+
+def build_fleet(args: argparse.Namespace) -> SimFleet:
+    """A (not yet started) fleet from parsed arguments.
+
+    Raises:
+        ConfigError: On any impossible value.
+    """
+    count = args.vehicles
+    if count < 1 or count > 254:
+        raise ConfigError(ARGUMENTS_SOURCE, "vehicles", f"must be in [1, 254], got {count}")
+    if not 1 <= args.first_sysid <= 255 - count:
+        raise ConfigError(
+            ARGUMENTS_SOURCE, "first_sysid", f"sysids {args.first_sysid}.. leave 1..254"
+        )
+    positions = (
+        grid_positions_ned(count)
+        if args.positions_ned is None
+        else parse_positions_ned(args.positions_ned, count)
+    )
+    key = None if args.signing_key is None else parse_signing_key(args.signing_key)
+    configs = [
+        VehicleConfig(
+            sysid=args.first_sysid + i,
+            start_position_ned_m=(north, east, 0.0),
+            ready_after_s=args.ready_after,
+            max_accel_mps2=args.max_accel,
+            max_speed_mps=args.max_speed,
+            battery_flight_s=args.battery_flight_s,
+            signing_key=key,
+        )
+        for i, (north, east) in enumerate(positions)
+    ]
+    outputs = [parse_address(text) for text in args.out]
+    return SimFleet(configs, base_port=args.base_port, outputs=outputs, seed=args.seed)
+
+
+def _sysid(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError as e:
+        raise ConfigError(ARGUMENTS_SOURCE, "sysid", f"not an integer: {text!r}") from e
+
+
+def _number(text: str, key: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as e:
+        raise ConfigError(ARGUMENTS_SOURCE, key, f"not a number: {text!r}") from e
+    if not math.isfinite(value):
+        raise ConfigError(ARGUMENTS_SOURCE, key, f"not finite: {text!r}")
+    return value
+
+
+def _state_json(fleet: SimFleet) -> str:
+    return json.dumps({"vehicles": [s.as_dict() for s in fleet.state()]}, separators=(",", ":"))
+
+
+_ARITY = {
+    "cut": 1,
+    "restore": 1,
+    "pose-off": 1,
+    "pose-on": 1,
+    "battery": 2,
+    "push": 4,
+    "garbage": 2,
+    "state": 0,
+    "quit": 0,
+}
+
+
+def execute_command(fleet: SimFleet, line: str) -> tuple[str, bool]:
+    """Run one stdin command against ``fleet``.
+
+    Args:
+        fleet: A running fleet.
+        line: One command line (see the module docstring).
+
+    Returns:
+        The answer line (without newline) and whether the process should quit.
+    """
+    words = line.split()
+    if not words:
+        return "error empty command", False
+    name, args = words[0], words[1:]
+    if name not in _ARITY:
+        return f"error unknown command {name!r}", False
+    if len(args) != _ARITY[name]:
+        return f"error {name} takes {_ARITY[name]} argument(s), got {len(args)}", False
+    echo = " ".join(words)
+    try:
+        if name == "quit":
+            return "ok quit", True
+        if name == "state":
+            return f"ok state {_state_json(fleet)}", False
+        sysid = _sysid(args[0])
+        actions: dict[str, Callable[[], None]] = {
+            "cut": lambda: fleet.cut(sysid),
+            "restore": lambda: fleet.restore(sysid),
+            "pose-off": lambda: fleet.pose_off(sysid),
+            "pose-on": lambda: fleet.pose_on(sysid),
+            "battery": lambda: fleet.set_battery(sysid, _number(args[1], "battery")),
+            "push": lambda: fleet.push(sysid, [_number(a, "push") for a in args[1:]]),
+            "garbage": lambda: fleet.garbage(sysid, int(_number(args[1], "garbage"))),
+        }
+        actions[name]()
+    except ConfigError as e:
+        if e.key == "sysid":
+            return f"error unknown vehicle {args[0]}", False
+        return f"error {name}: {e.reason}", False
+    except SimVehicleError as e:
+        return f"error {name}: {e}", False
+    return f"ok {echo}", False
+
+
+def serve_commands(fleet: SimFleet, stdin: TextIO, stdout: TextIO, stop: threading.Event) -> None:
+    """Answer commands from ``stdin`` until ``quit`` (sets ``stop``) or end of input.
+
+    End of input does not set ``stop``.
+    """
+    for line in stdin:
+        if not line.strip():
+            continue
+        answer, quit_now = execute_command(fleet, line)
+        stdout.write(answer + "\n")
+        stdout.flush()
+        if quit_now:
+            stop.set()
+            return
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the simulated vehicles until ``quit``, SIGTERM or SIGINT.
+
+    Args:
+        argv: Arguments without the program name; ``sys.argv[1:]`` if omitted.
+
+    Returns:
+        0 on a clean exit, 1 if a socket could not be bound or the loop died, 2 on a
+        bad argument value.
+    """
+    args = build_parser().parse_args(None if argv is None else list(argv))
+    try:
+        fleet = build_fleet(args)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        fleet.start()
+    except OSError as e:
+        print(f"error: cannot bind the vehicles' UDP ports: {e}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+
+        def _on_signal(signum: int, frame: FrameType | None) -> None:
+            stop.set()
+
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            previous[signum] = signal.signal(signum, _on_signal)
+    try:
+        for sysid, (host, port) in fleet.addresses:
+            print(f"vehicle {sysid} udp:{host}:{port}")
+        print("ready", flush=True)
+        reader = threading.Thread(
+            target=serve_commands,
+            args=(fleet, sys.stdin, sys.stdout, stop),
+            name="sitl-stdin",
+            daemon=True,  # blocked in a read at exit; nothing to clean up in it
+        )
+        reader.start()
+        while not stop.wait(0.2):
+            if not fleet.running:
+                print(f"error: simulation loop died: {fleet.error!r}", file=sys.stderr)
+                return 1
+        return 0
+    finally:
+        fleet.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

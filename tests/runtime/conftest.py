@@ -1,0 +1,95 @@
+"""Missions against simulated MAVLink vehicles in a child process (127.0.0.1 only)."""
+
+from __future__ import annotations
+
+import copy
+import random
+import socket
+import tomllib
+from collections.abc import Iterator
+from contextlib import closing, contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from groundstation.log.mcap_log import run_metadata
+from groundstation.missions import Mission, mission_from_mapping
+from groundstation.runtime.compose import make_bridges
+from groundstation.runtime.logsink import LogSink
+from groundstation.runtime.sitl import SitlProcess
+from groundstation.runtime.station import FlightSummary, Station
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_ports(count: int, attempts: int = 50) -> int:
+    """A base port such that base..base+count-1 are free UDP ports on 127.0.0.1."""
+    rng = random.Random()
+    for _ in range(attempts):
+        base = rng.randrange(20000, 60000 - count)
+        socks = []
+        try:
+            for port in range(base, base + count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free UDP ports")
+
+
+def mission_data(name: str = "sitl-4.toml", *, flock_s: float = 10.0) -> dict[str, Any]:
+    """An example mission on free ports, with a shorter flock and a faster reference."""
+    data = tomllib.loads((ROOT / "examples" / name).read_text())
+    base = free_ports(len(data["vehicles"]))
+    for i, v in enumerate(data["vehicles"]):
+        v["address"] = f"udpout:127.0.0.1:{base + i}"
+    for step in data["sequence"]:
+        if step["action"] == "flock":
+            step["duration_s"] = flock_s
+    data["mission"]["name"] = "test-" + data["mission"]["name"]
+    return data
+
+
+def make_mission(data: dict[str, Any]) -> Mission:
+    return mission_from_mapping(copy.deepcopy(data), "<test>")
+
+
+@contextmanager
+def sitl(mission: Mission, *extra: str) -> Iterator[SitlProcess]:
+    with closing(SitlProcess(mission, extra_args=["--ready-after", "1.0", *extra])) as proc:
+        yield proc
+
+
+def fly(
+    mission: Mission, log_path: Path | None = None, **station_kwargs: Any
+) -> tuple[Station, FlightSummary]:
+    log = None
+    if log_path is not None:
+        log = LogSink(
+            log_path,
+            run_metadata(
+                scenario=mission.settings.name,
+                controller="dmpc",
+                flock=mission.flock,
+                n=len(mission.vehicles),
+                admm=mission.admm,
+            ),
+        )
+    station = Station(mission, make_bridges(mission), log=log, **station_kwargs)
+    try:
+        summary = station.fly()
+    finally:
+        if log is not None:
+            log.close()
+    return station, summary
+
+
+@pytest.fixture
+def lines() -> list[str]:
+    return []

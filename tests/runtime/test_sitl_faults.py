@@ -1,0 +1,162 @@
+"""Faults in flight against simulated vehicles: each ends in its defined safe state, with
+no collision, while the station keeps flying the others."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import pytest
+
+from groundstation.control.admm import LocalController
+from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.runtime.sitl import SitlProcess
+from groundstation.runtime.station import FlightSummary, Station
+from groundstation.runtime.workers import default_controllers
+from groundstation.safety.monitors import Action
+from tests.runtime.conftest import make_mission, mission_data, sitl
+
+pytestmark = pytest.mark.slow
+
+FAULTY = "v2"  # sysid 2
+
+
+def _fly_with_fault(
+    data: dict[str, Any],
+    inject: Callable[[SitlProcess, Station], None] | None,
+    **station_kwargs: Any,
+) -> tuple[FlightSummary, dict[str, Any], Station]:
+    """Fly the mission, call ``inject`` 2 s into the flocking, return the summary."""
+    from groundstation.runtime.compose import make_bridges
+
+    mission = make_mission(data)
+    with sitl(mission) as proc:
+        station = Station(mission, make_bridges(mission), **station_kwargs)
+        result: list[FlightSummary] = []
+        flight = threading.Thread(target=lambda: result.append(station.fly()), daemon=True)
+        flight.start()
+        try:
+            assert station.phases["flock"].wait(60.0), "never started flocking"
+            threading.Event().wait(2.0)  # let the flock settle into formation first
+            if inject is not None:
+                inject(proc, station)
+        finally:
+            flight.join(120.0)
+        assert not flight.is_alive() and result, "the flight did not end"
+        state = proc.state()
+    return result[0], state, station
+
+
+def _by_sysid(state: dict[str, Any], sysid: int) -> dict[str, Any]:
+    return next(v for v in state["vehicles"] if v["sysid"] == sysid)
+
+
+def _others_flew_and_landed(summary: FlightSummary, state: dict[str, Any]) -> None:
+    assert summary.separation_violations == 0, summary.min_separation_m
+    for v in summary.vehicles:
+        if v.vehicle_id == FAULTY:
+            continue
+        assert v.took_off and v.action == "NONE", v
+        sysid = int(v.vehicle_id[1:])
+        sim = _by_sysid(state, sysid)
+        assert sim["landed"] and not sim["armed"], sim
+
+
+def _event_kinds(summary: FlightSummary, vehicle: str) -> set[str]:
+    return {e.kind for e in summary.events if e.vehicle_id == vehicle}
+
+
+def _faulty(summary: FlightSummary):
+    return next(v for v in summary.vehicles if v.vehicle_id == FAULTY)
+
+
+def test_a_vehicle_whose_link_is_cut_is_left_hovering_and_avoided() -> None:
+    data = mission_data(flock_s=9.0)
+    summary, state, _station = _fly_with_fault(data, lambda p, s: p.command("cut 2"))
+    _others_flew_and_landed(summary, state)
+    assert "link_loss" in _event_kinds(summary, FAULTY)
+    sim = _by_sysid(state, 2)
+    # The autopilot's own GUID_TIMEOUT stopped it: hovering in place, still in the air.
+    assert not sim["landed"] and np.linalg.norm(sim["velocity_ned_mps"]) < 0.1
+
+
+def test_a_vehicle_whose_link_comes_back_is_landed() -> None:
+    data = mission_data(flock_s=9.0)
+
+    def cut_and_restore(p: SitlProcess, s: Station) -> None:
+        p.command("cut 2")
+        threading.Event().wait(3.0)  # long enough for the link-loss interlock
+        p.command("restore 2")
+
+    summary, state, _ = _fly_with_fault(data, cut_and_restore)
+    _others_flew_and_landed(summary, state)
+    sim = _by_sysid(state, 2)
+    assert sim["landed"] and not sim["armed"]
+
+
+def test_a_frozen_pose_stream_lands_the_vehicle() -> None:
+    data = mission_data(flock_s=9.0)
+    summary, state, _ = _fly_with_fault(data, lambda p, s: p.command("pose-off 2"))
+    _others_flew_and_landed(summary, state)
+    assert "pose_loss" in _event_kinds(summary, FAULTY)
+    assert _faulty(summary).action == Action.LAND.name
+    sim = _by_sysid(state, 2)
+    assert sim["landed"] and not sim["armed"]
+
+
+def test_garbage_and_nan_mavlink_on_the_socket_change_nothing() -> None:
+    data = mission_data(flock_s=9.0)
+    summary, state, _ = _fly_with_fault(data, lambda p, s: p.command("garbage 2 200"))
+    assert summary.completed
+    _others_flew_and_landed(summary, state)
+    assert _faulty(summary).action == "NONE"
+    assert _by_sysid(state, 2)["landed"]
+
+
+def test_a_battery_drained_to_critical_lands_the_vehicle() -> None:
+    data = mission_data(flock_s=9.0)
+    summary, state, _ = _fly_with_fault(data, lambda p, s: p.command("battery 2 0.10"))
+    _others_flew_and_landed(summary, state)
+    assert "battery_critical" in _event_kinds(summary, FAULTY)
+    assert _faulty(summary).action == Action.LAND.name
+    assert _by_sysid(state, 2)["landed"]
+
+
+def test_a_vehicle_pushed_toward_the_fence_is_stopped_before_it() -> None:
+    data = mission_data(flock_s=9.0)
+    data["geofence"]["min_m"][1] = -2.5  # the south wall, 2.5 m from v1 and v2
+    # v2 stands at (2.5, 0); push it south (NED -north = ENU -y) harder than ū.
+    summary, state, _ = _fly_with_fault(data, lambda p, s: p.command("push 2 -1.3 0 0"))
+    _others_flew_and_landed(summary, state)
+    assert "geofence" in _event_kinds(summary, FAULTY)
+    assert _faulty(summary).action in (Action.BRAKE.name, Action.LAND.name)
+    sim = _by_sysid(state, 2)
+    assert sim["position_ned_m"][0] > -2.5 - 1.0  # stopped at (or just past) the wall
+
+
+class _RaisesAfter(LocalController):
+    calls = 0
+
+    def solve(self):  # type: ignore[override]
+        type(self).calls += 1
+        if type(self).calls > 20:
+            raise RuntimeError("injected controller fault")
+        return super().solve()
+
+
+def _second_raises(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
+    ctrls = list(default_controllers(flock, admm, n))
+    ctrls[1].__class__ = _RaisesAfter  # vehicle index 1 is v2
+    return ctrls
+
+
+def test_a_controller_thread_that_raises_brakes_its_vehicle() -> None:
+    data = mission_data(flock_s=9.0)
+    _RaisesAfter.calls = 0
+    summary, state, _ = _fly_with_fault(data, None, controllers=_second_raises)
+    _others_flew_and_landed(summary, state)
+    assert "controller_failure" in _event_kinds(summary, FAULTY)
+    assert _faulty(summary).action == Action.BRAKE.name
+    assert _by_sysid(state, 2)["landed"]  # braked, then landed with the others

@@ -1,0 +1,71 @@
+"""Whole missions flown through the MAVLink bridge against simulated vehicles that run
+as a separate process over UDP, as an operator would test before a flight."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.log.mcap_log import read_flight_log
+from groundstation.runtime.station import FlightSummary
+from tests.runtime.conftest import fly, make_mission, mission_data, sitl
+
+pytestmark = pytest.mark.slow
+
+
+def _check_flight(summary: FlightSummary, state: dict, n: int) -> None:
+    assert summary.completed, summary.reason
+    assert all(v.took_off for v in summary.vehicles)
+    assert summary.separation_violations == 0
+    assert summary.min_separation_m >= summary.separation_floor_m
+    vehicles = state["vehicles"]
+    assert len(vehicles) == n
+    for v in vehicles:
+        assert v["landed"] and not v["armed"], v
+    for v in summary.vehicles:
+        assert v.setpoints_sent > 0
+        assert v.max_setpoint_gap_s < 0.2  # the stream never gapped by more than 200 ms
+
+
+def test_four_signed_vehicles_take_off_flock_past_the_obstacle_and_land(tmp_path: Path) -> None:
+    data = mission_data("sitl-4.toml", flock_s=14.0)
+    data["reference"]["velocity_mps"] = [0.8, 0.0]
+    data["obstacles"][0]["position_m"] = [7.25, 1.75]
+    data["signing"] = {"key_hex": "5a" * 32}
+    mission = make_mission(data)
+    with sitl(mission) as proc:
+        _, summary = fly(mission, tmp_path / "flight.mcap")
+        state = proc.state()
+    _check_flight(summary, state, 4)
+    assert summary.min_obstacle_distance_m >= mission.obstacles[0].radius_m - 0.1
+    log = read_flight_log(tmp_path / "flight.mcap")
+    period = mission.flock.sample_time_s
+    assert 0.8 * 14.0 / period <= log.k.size <= 1.2 * 14.0 / period
+    final_x = np.nanmean(log.position_m[-1, :, 0])
+    assert final_x > mission.obstacles[0].position_m[0] + 1.0  # the flock went past it
+
+
+def test_ten_vehicles_take_off_flock_past_the_obstacle_and_land(tmp_path: Path) -> None:
+    data = mission_data("sitl-10.toml", flock_s=14.0)
+    data["reference"]["velocity_mps"] = [0.8, 0.0]
+    mission = make_mission(data)
+    with sitl(mission) as proc:
+        _, summary = fly(mission, tmp_path / "flight.mcap")
+        state = proc.state()
+    _check_flight(summary, state, 10)
+    log = read_flight_log(tmp_path / "flight.mcap")
+    assert log.position_m.shape[1] == 10
+    assert np.all(log.iterations >= 1)
+
+
+def test_an_unsigned_station_cannot_arm_a_signing_vehicle() -> None:
+    mission = make_mission(mission_data("sitl-4.toml"))
+    with sitl(mission, "--signing-key", "11" * 32) as proc:
+        _, summary = fly(mission)
+        state = proc.state()
+    assert not summary.completed
+    assert not any(v.took_off for v in summary.vehicles)
+    for v in state["vehicles"]:
+        assert not v["armed"] and v["landed"]
