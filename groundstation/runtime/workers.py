@@ -53,7 +53,8 @@ class StepCommand:
         neighbours: N_i(k) among the vehicles under flock control.
         obstacle_position_m: (n_o, H, m) predicted obstacle positions (17).
         obstacle_radius_m: (n_o,) their radii.
-        deadline_s: Station time by which the result must be in.
+        deadline_s: Station time by which the worker must have finished; it stops
+            waiting for silent neighbours then.
     """
 
     k: int
@@ -374,6 +375,12 @@ class ThreadedDmpc:
         start = self._clock()
         k = self._k
         self._k += 1
+        # ADMM is an anytime algorithm: rather than lose a step to the deadline, stop
+        # iterating while the result can still arrive in time (the last iteration took
+        # as long as the next will), and let workers give up on a silent neighbour a
+        # little before the coordinator gives up on them.
+        budget = max(deadline_s - start, 0.0)
+        worker_deadline = deadline_s - 0.15 * budget
         flock = self.flock
         active = sorted(states)
         ref = reference_trajectory(self._model, reference.stacked(), flock.horizon)
@@ -388,13 +395,16 @@ class ThreadedDmpc:
         for a, i in enumerate(active):
             nbrs = tuple(active[b] for b in local[a])
             self._boxes[i].put(
-                StepCommand(k, np.asarray(states[i], float), ref, nbrs, obs_pos, obs_r, deadline_s)
+                StepCommand(
+                    k, np.asarray(states[i], float), ref, nbrs, obs_pos, obs_r, worker_deadline
+                )
             )
 
         iterations = 0
         residual = 0.0
         finished: dict[int, WorkerResult] = {}
         running = set(active)
+        iteration_start = self._clock()
         for it in range(1, self.admm.max_iterations + 1):
             msgs = self._coordinator.collect(
                 _report_or_result(k, it),
@@ -411,10 +421,14 @@ class ThreadedDmpc:
                 break
             iterations = it
             residual = max(r.residual for r in reports)
+            now = self._clock()
+            last_iteration_s = now - iteration_start
+            iteration_start = now
             stop = (
                 residual <= self.admm.epsilon  # (12) for every vehicle
                 or it == self.admm.max_iterations
                 or len(reports) < len(running)  # someone is late: finish by the deadline
+                or now + 1.5 * last_iteration_s > worker_deadline  # no time for another
             )
             for r in reports:
                 self._boxes[r.sender].put(Decision(k, it, stop))

@@ -3,6 +3,7 @@ that stay with their own vehicle."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 
@@ -98,5 +99,41 @@ def test_vehicles_left_out_take_no_part(paper) -> None:
         )
         assert set(res.inputs) == set(range(n)) - {4}
         assert not res.late
+    finally:
+        threaded.close()
+
+
+class _Slow(LocalController):
+    def solve(self):  # type: ignore[override]
+        time.sleep(0.004)  # a slow solver (releases the GIL like a C solver would)
+        return super().solve()
+
+
+def _slow(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
+    ctrls = list(default_controllers(flock, admm, n))
+    for c in ctrls:
+        c.__class__ = _Slow
+    return ctrls
+
+
+def test_near_the_deadline_admm_stops_early_and_every_vehicle_still_gets_its_input(paper) -> None:
+    n = paper.initial_state.n
+    admm = dataclasses.replace(paper.admm, epsilon=1e-9, max_iterations=50)  # never converges
+    threaded = ThreadedDmpc(paper.flock, admm, n, controllers=_slow)
+    try:
+        x = paper.initial_state.stacked()
+        threaded.step(
+            {i: x[i] for i in range(n)},
+            paper.reference,
+            paper.obstacles,
+            deadline_s=time.monotonic() + 5.0,
+        )  # warm up the workspaces
+        start = time.monotonic()
+        res = threaded.step(
+            {i: x[i] for i in range(n)}, paper.reference, paper.obstacles, deadline_s=start + 0.25
+        )
+        assert set(res.inputs) == set(range(n)) and not res.late
+        assert 1 <= res.iterations < 50
+        assert time.monotonic() - start <= 0.25 + 0.05
     finally:
         threaded.close()
