@@ -744,9 +744,7 @@ class Station:
                 )
             )
         self._log.event(TOPIC_VEHICLES, {"t": t, "vehicles": vehicles}, t)
-        if not control or self._dmpc is None:
-            return
-        step = self._last_step
+        step = self._last_step if control else None
         n = len(self._vehicles)
         pos = np.full((n, 2), np.nan)
         vel = np.full((n, 2), np.nan)

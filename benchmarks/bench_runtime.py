@@ -1,0 +1,137 @@
+"""The ground station flying simulated MAVLink vehicles over real UDP, timed.
+
+Run by hand:  python benchmarks/bench_runtime.py [--vehicles 10] [--minutes 5]
+
+Starts ``--vehicles`` simulated ArduCopters in a child process, flies the built-in
+``sitl-10`` mission (or its first N vehicles) with the flock going back and forth along
+the x axis past the obstacle for ``--minutes`` of flocking at the mission's 10 Hz, and
+reports: missed control deadlines, cycle lateness (p50/p99/max), DMPC step time,
+pose-to-setpoint latency (p50/p99), the longest gap in each vehicle's setpoint
+stream, and interlock events. Prints a table and writes
+``benchmarks/results/bench_runtime.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import platform
+import random
+import socket
+import sys
+import time
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from groundstation.missions import mission_from_mapping
+from groundstation.runtime.compose import make_bridges
+from groundstation.runtime.sitl import SitlProcess
+from groundstation.runtime.station import Station
+
+
+def _free_base_port(count: int) -> int:
+    rng = random.Random()
+    for _ in range(100):
+        base = rng.randrange(20000, 60000 - count)
+        socks = []
+        try:
+            for port in range(base, base + count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free UDP ports")
+
+
+def _mission(vehicles: int, minutes: float):  # type: ignore[no-untyped-def]
+    entry = resources.files("groundstation").joinpath("builtin_missions", "sitl-10.toml")
+    data = tomllib.loads(entry.read_text())
+    data["vehicles"] = data["vehicles"][:vehicles]
+    base = _free_base_port(vehicles)
+    for i, v in enumerate(data["vehicles"]):
+        v["address"] = f"udpout:127.0.0.1:{base + i}"
+    x0, y0 = data["reference"]["position_m"]
+    # Back and forth past the obstacle, far enough for the whole flight.
+    legs = int(minutes * 60 * 0.5 / 15.0) + 2
+    data["reference"] = {
+        "position_m": [x0, y0],
+        "velocity_mps": [0.5, 0.0],
+        "waypoints_m": [[x0 + 15.0 * (i % 2 == 0), y0] for i in range(legs)],
+    }
+    for step in data["sequence"]:
+        if step["action"] == "flock":
+            step["duration_s"] = minutes * 60.0
+    return mission_from_mapping(copy.deepcopy(data), "<bench_runtime>")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicles", type=int, default=10)
+    ap.add_argument("--minutes", type=float, default=5.0)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_runtime.json"))
+    args = ap.parse_args()
+    mission = _mission(args.vehicles, args.minutes)
+    start = time.time()
+    with SitlProcess(mission, extra_args=["--ready-after", "1.0"]):
+        station = Station(
+            mission,
+            make_bridges(mission),
+            progress=lambda line: print(line, file=sys.stderr),
+            progress_interval_s=10.0,
+        )
+        s = station.fly()
+    gaps = {v.vehicle_id: v.max_setpoint_gap_s for v in s.vehicles}
+    result = {
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+        },
+        "vehicles": args.vehicles,
+        "control_period_s": mission.flock.sample_time_s,
+        "flock_s": s.flock_s,
+        "completed": s.completed,
+        "cycles": s.cycles,
+        "missed_deadlines": s.missed_deadlines,
+        "lateness_ms": dict(zip(("p50", "p99", "max"), s.lateness_ms, strict=True)),
+        "dmpc_step_ms": dict(zip(("p50", "p99", "max"), s.compute_ms, strict=True)),
+        "pose_to_setpoint_ms": dict(zip(("p50", "p99", "max"), s.latency_ms, strict=True)),
+        "max_setpoint_gap_s": max(gaps.values()),
+        "setpoint_gap_s": gaps,
+        "min_separation_m": s.min_separation_m,
+        "separation_violations": s.separation_violations,
+        "interlock_events": [f"{e.kind} {e.vehicle_id}: {e.detail}" for e in s.events],
+        "wall_s": time.time() - start,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    rows = [
+        ("vehicles", f"{args.vehicles}"),
+        ("flocking", f"{s.flock_s:.0f} s, {s.cycles} cycles"),
+        ("missed deadlines", f"{s.missed_deadlines}"),
+        ("lateness p50 / p99 / max", "{:.1f} / {:.1f} / {:.1f} ms".format(*s.lateness_ms)),
+        ("DMPC step p50 / p99 / max", "{:.1f} / {:.1f} / {:.1f} ms".format(*s.compute_ms)),
+        ("pose→setpoint p50 / p99", "{:.1f} / {:.1f} ms".format(*s.latency_ms[:2])),
+        ("longest setpoint gap", f"{1e3 * max(gaps.values()):.0f} ms"),
+        ("min separation", f"{s.min_separation_m:.2f} m ({s.separation_violations} violations)"),
+        ("interlock events", f"{len(s.events)}"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    for name, value in rows:
+        print(f"{name:<{width}}  {value}")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
