@@ -42,7 +42,9 @@ def test_four_signed_vehicles_take_off_flock_past_the_obstacle_and_land(tmp_path
     assert summary.min_obstacle_distance_m >= mission.obstacles[0].radius_m - 0.1
     log = read_flight_log(tmp_path / "flight.mcap")
     period = mission.flock.sample_time_s
-    assert 0.8 * 14.0 / period <= log.k.size <= 1.2 * 14.0 / period
+    flocking = np.count_nonzero(log.iterations >= 1)  # cycles with a DMPC step
+    assert 0.8 * 14.0 / period <= flocking <= 1.2 * 14.0 / period
+    assert log.k.size > flocking  # takeoff and landing are in the log too
     final_x = np.nanmean(log.position_m[-1, :, 0])
     assert final_x > mission.obstacles[0].position_m[0] + 1.0  # the flock went past it
 
