@@ -27,6 +27,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -304,10 +305,45 @@ class Station:
 
     def request_estop(self, vehicle_id: str | None = None) -> None:
         """Land one vehicle or all (any thread); takes effect at the next cycle."""
+        self._operator_call(
+            lambda: self._apply(self.supervisor.estop(self._clock(), vehicle_id))
+        ).result(timeout=5.0)
+
+    def request_kill(self, vehicle_id: str | None = None) -> str:
+        """First step of a kill (any thread): returns the token to confirm with.
+
+        Nothing happens to the vehicle until :meth:`confirm_kill` is called with the
+        token within the interlocks' ``kill_confirm_s``.
+        """
+        token: str = self._operator_call(
+            lambda: self.supervisor.request_kill(self._clock(), vehicle_id)
+        ).result(timeout=5.0)
+        return token
+
+    def confirm_kill(self, token: str) -> None:
+        """Second step of a kill (any thread): stops the motors at the next cycle.
+
+        Raises:
+            KillRejected: The token is wrong, used or expired; nothing happens.
+        """
+        self._operator_call(
+            lambda: self._apply(self.supervisor.confirm_kill(self._clock(), token))
+        ).result(timeout=5.0)
+
+    def _operator_call(self, action: Callable[[], object]) -> concurrent.futures.Future[Any]:
+        """Run ``action`` on the station thread at the next cycle; its result or error
+        comes back through the future."""
+        future: concurrent.futures.Future[Any] = concurrent.futures.Future()
+
+        def run() -> None:
+            try:
+                future.set_result(action())
+            except Exception as e:  # handed back to the caller's thread
+                future.set_exception(e)
+
         with self._operator_lock:
-            self._operator.append(
-                lambda: self._apply(self.supervisor.estop(self._clock(), vehicle_id))
-            )
+            self._operator.append(run)
+        return future
 
     # ------------------------------------------------------------------ phases
 

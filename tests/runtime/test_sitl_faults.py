@@ -160,3 +160,33 @@ def test_a_controller_thread_that_raises_brakes_its_vehicle() -> None:
     assert "controller_failure" in _event_kinds(summary, FAULTY)
     assert _faulty(summary).action == Action.BRAKE.name
     assert _by_sysid(state, 2)["landed"]  # braked, then landed with the others
+
+
+def test_an_emergency_stop_of_one_vehicle_lands_it_and_the_others_fly_on() -> None:
+    data = mission_data(flock_s=9.0)
+    summary, state, _ = _fly_with_fault(data, lambda p, s: s.request_estop(FAULTY))
+    _others_flew_and_landed(summary, state)
+    assert "estop" in _event_kinds(summary, FAULTY)
+    assert _faulty(summary).action == Action.LAND.name
+    assert _by_sysid(state, 2)["landed"] and not _by_sysid(state, 2)["armed"]
+
+
+def test_a_kill_needs_its_confirmation_then_stops_the_motors_in_flight() -> None:
+    from groundstation.safety.errors import KillRejected
+
+    data = mission_data(flock_s=9.0)
+    outcome: dict[str, Any] = {}
+
+    def kill(p: SitlProcess, s: Station) -> None:
+        token = s.request_kill(FAULTY)
+        with pytest.raises(KillRejected):
+            s.confirm_kill("not-the-token")
+        outcome["before"] = _by_sysid(p.state(), 2)
+        s.confirm_kill(token)
+
+    summary, state, _ = _fly_with_fault(data, kill)
+    _others_flew_and_landed(summary, state)
+    assert outcome["before"]["armed"] and not outcome["before"]["landed"]  # not yet
+    assert _faulty(summary).action == Action.KILL.name
+    sim = _by_sysid(state, 2)
+    assert not sim["armed"] and sim["landed"]  # motors stopped; it fell to the ground
