@@ -41,11 +41,13 @@ from bridges.base import (
     VehicleBridge,
 )
 from groundstation.control.graph import edges as graph_edges
+from groundstation.control.metrics import q_weights, tracking_error
 from groundstation.control.model import admm_adjustments
 from groundstation.control.types import ControlStats, FloatArray, Obstacle, Reference, StepRecord
 from groundstation.errors import GroundStationError
-from groundstation.missions import ACTIONS, Mission
+from groundstation.missions import ACTIONS, Mission, ReferencePlan
 from groundstation.runtime.logsink import LogSink
+from groundstation.runtime.snapshot import StationSnapshot, VehicleSnapshot
 from groundstation.runtime.workers import (
     ControllerFactory,
     FlockStepResult,
@@ -187,6 +189,8 @@ class _Vehicle:
     last_input: FloatArray = field(default_factory=lambda: np.zeros(2))
     last_pose: Pose | None = None
     hold_enu_m: FloatArray | None = None  # where a braking vehicle holds (xy)
+    operator_hold: bool = False  # held by the operator (not an interlock)
+    last_setpoint: Setpoint | None = None
 
 
 class Station:
@@ -201,6 +205,8 @@ class Station:
         progress: Receives one human-readable line at a time.
         stop: Set it (from a signal handler, say) to land everything and end.
         progress_interval_s: Time between progress lines while flying.
+        interactive: Wait for :meth:`proceed` before every mission step, and flock
+            until :meth:`proceed` rather than for the step's duration (the dashboard).
     """
 
     def __init__(
@@ -214,6 +220,7 @@ class Station:
         progress: Callable[[str], None] | None = None,
         stop: threading.Event | None = None,
         progress_interval_s: float = 2.0,
+        interactive: bool = False,
     ) -> None:
         missing = [v.vehicle_id for v in mission.vehicles if v.vehicle_id not in bridges]
         if missing:
@@ -258,6 +265,15 @@ class Station:
         self._errors_lock = threading.Lock()
         self._operator: list[Callable[[], None]] = []
         self._flock_start: float | None = None
+        self._interactive = interactive
+        self._proceed = threading.Event()
+        self._phase = "idle"
+        self._paused = False
+        self._plan = mission.reference
+        self._plan_t = 0.0
+        self._plan_clock: float | None = None
+        self._snapshot: StationSnapshot | None = None
+        self._recent: list[InterlockEvent] = []
         self.phases = {action: threading.Event() for action in ACTIONS}
         """Set when the mission step of that name starts (tests and the TUI wait on them)."""
         self._last_step: FlockStepResult | None = None
@@ -273,6 +289,12 @@ class Station:
                 if self.stop_requested.is_set():
                     reason = "stop requested"
                     break
+                if self._interactive:
+                    self._wait_for_operator(step.action)
+                    if self.stop_requested.is_set():
+                        reason = "stop requested"
+                        break
+                self._phase = step.action
                 self._mission_event(f"step {step.action}")
                 self.phases[step.action].set()
                 if step.action == "connect":
@@ -297,11 +319,102 @@ class Station:
         finally:
             try:
                 if any(self._airborne(v) or v.status == Status.ARMED for v in self._vehicles):
+                    self._phase = "land"
                     self._land_all(reason or "end of mission")
             finally:
+                self._phase = "done"
+                self._publish_snapshot(self._clock(), None)
                 summary = self._summary(completed, reason)
                 self._shutdown()
         return summary
+
+    # ------------------------------------------------------------------ operator
+
+    def snapshot(self) -> StationSnapshot | None:
+        """The latest snapshot (any thread; None before the first)."""
+        return self._snapshot
+
+    def proceed(self) -> None:
+        """Start the next mission step (interactive mode), or end flocking early."""
+        self._proceed.set()
+
+    def pause(self) -> None:
+        """Every flocking vehicle stops and holds; the reference stops too."""
+        self._operator_call(self._set_paused, True).result(timeout=5.0)
+
+    def resume(self) -> None:
+        """Release a pause."""
+        self._operator_call(self._set_paused, False).result(timeout=5.0)
+
+    def hold(self, vehicle_id: str) -> None:
+        """Take one vehicle out of the flock: it stops and holds (an obstacle to the rest)."""
+        self._operator_call(self._hold_one, vehicle_id).result(timeout=5.0)
+
+    def land(self, vehicle_id: str | None = None) -> None:
+        """Land one vehicle, or all of them."""
+        self._operator_call(self._land_some, vehicle_id).result(timeout=5.0)
+
+    def set_reference_velocity(self, velocity_mps: FloatArray) -> None:
+        """Fly on from the current reference position at this velocity (clamped to v̄)."""
+        self._operator_call(self._set_velocity, np.asarray(velocity_mps, float)).result(timeout=5.0)
+
+    def _set_paused(self, paused: bool) -> None:
+        if paused == self._paused:
+            return
+        self._paused = paused
+        for v in self._vehicles:
+            if v.status == Status.FLOCKING:
+                v.hold_enu_m = None  # a fresh stopping point on pause, none on resume
+        self._mission_event("pause" if paused else "resume")
+
+    def _hold_one(self, vehicle_id: str) -> None:
+        v = self._vehicle(vehicle_id)
+        if v.status in (Status.FLOCKING, Status.TAKING_OFF):
+            v.status = Status.OVERRIDDEN
+            v.operator_hold = True
+            v.hold_enu_m = None
+            self._mission_event(f"operator hold {vehicle_id}")
+
+    def _land_some(self, vehicle_id: str | None) -> None:
+        targets = self._vehicles if vehicle_id is None else [self._vehicle(vehicle_id)]
+        for v in targets:
+            if self._airborne(v) and v.status != Status.LANDING:
+                v.status = Status.LANDING
+                self._land(v)
+        self._mission_event(f"operator land {vehicle_id or 'all'}")
+
+    def _set_velocity(self, velocity_mps: FloatArray) -> None:
+        if velocity_mps.shape != (2,) or not np.all(np.isfinite(velocity_mps)):
+            raise ValueError(f"reference velocity must be 2 finite numbers, got {velocity_mps}")
+        speed = float(np.linalg.norm(velocity_mps))
+        vmax = self.mission.flock.max_speed_mps
+        if speed > vmax:
+            velocity_mps = velocity_mps * (vmax / speed)
+        here = self._plan.at(self._plan_t).position_m
+        self._plan = ReferencePlan(here, velocity_mps)
+        self._plan_t = 0.0
+        self._mission_event(f"reference velocity {velocity_mps.round(3).tolist()} m/s")
+
+    def _vehicle(self, vehicle_id: str) -> _Vehicle:
+        v = self._by_id.get(vehicle_id)
+        if v is None:
+            raise ValueError(f"no vehicle {vehicle_id!r} (known: {', '.join(self._by_id)})")
+        return v
+
+    def _wait_for_operator(self, step: str) -> None:
+        """Interactive mode: keep cycling (monitors, snapshots) until proceed()."""
+        self._phase = f"ready: {step}"
+        self._progress(f"waiting for the operator to start: {step}")
+        connected = any(v.status != Status.IDLE for v in self._vehicles)
+        period = self.mission.flock.sample_time_s
+        while not self._proceed.is_set() and not self.stop_requested.is_set():
+            if connected:
+                self._run_cycles(until=lambda now: self._proceed.is_set(), control=False)
+            else:
+                self._drain_operator()
+                self._publish_snapshot(self._clock(), None)
+                self.stop_requested.wait(period)
+        self._proceed.clear()
 
     def request_estop(self, vehicle_id: str | None = None) -> None:
         """Land one vehicle or all (any thread); takes effect at the next cycle."""
@@ -330,14 +443,16 @@ class Station:
             lambda: self._apply(self.supervisor.confirm_kill(self._clock(), token))
         ).result(timeout=5.0)
 
-    def _operator_call(self, action: Callable[[], object]) -> concurrent.futures.Future[Any]:
-        """Run ``action`` on the station thread at the next cycle; its result or error
-        comes back through the future."""
+    def _operator_call(
+        self, action: Callable[..., object], *args: object
+    ) -> concurrent.futures.Future[Any]:
+        """Run ``action(*args)`` on the station thread at the next cycle; its result or
+        error comes back through the future."""
         future: concurrent.futures.Future[Any] = concurrent.futures.Future()
 
         def run() -> None:
             try:
-                future.set_result(action())
+                future.set_result(action(*args))
             except Exception as e:  # handed back to the caller's thread
                 future.set_exception(e)
 
@@ -447,7 +562,11 @@ class Station:
         )
         self._flock_start = self._clock()
         end = self._flock_start + duration_s
-        self._run_cycles(until=lambda now: now >= end, control=True)
+        if self._interactive:  # until the operator moves on
+            self._run_cycles(until=lambda now: self._proceed.is_set(), control=True)
+            self._proceed.clear()
+        else:
+            self._run_cycles(until=lambda now: now >= end, control=True)
         self._flock_s = self._flock_time(self._clock())
         for v in self._vehicles:
             pose = v.bridge.telemetry().pose
@@ -510,11 +629,14 @@ class Station:
             )
         return views
 
-    def _cycle(self, now: float, deadline: float, control: bool) -> None:
+    def _drain_operator(self) -> None:
         with self._operator_lock:
             pending, self._operator = self._operator, []
         for action in pending:
             action()
+
+    def _cycle(self, now: float, deadline: float, control: bool) -> None:
+        self._drain_operator()
         views = self._views(now)
         self._apply(self.supervisor.evaluate(now, views))
         self._update_landed(views)
@@ -524,11 +646,13 @@ class Station:
         else:
             self._hold_overridden(views)
         self._log_cycle(now, views, control)
+        self._publish_snapshot(now, views)
         if now - self._last_progress >= self._progress_s:
             self._last_progress = now
             self._progress(self._progress_line(now, views))
 
     def _apply(self, events: Sequence[InterlockEvent]) -> None:
+        self._recent = (self._recent + list(events))[-50:]
         for ev in events:
             self._progress(
                 f"interlock {ev.kind} {ev.vehicle_id or 'all'}: {ev.action.name} ({ev.detail})"
@@ -628,7 +752,7 @@ class Station:
         return 0.0 if self._flock_start is None else now - self._flock_start
 
     def _reference(self, now: float) -> Reference:
-        return self.mission.reference.at(self._flock_time(now))
+        return self._plan.at(self._plan_t)
 
     def _mission_obstacles(self, now: float) -> tuple[Obstacle, ...]:
         dt = self._flock_time(now)
@@ -637,6 +761,12 @@ class Station:
     def _control(self, now: float, deadline: float, views: Mapping[str, VehicleView]) -> None:
         assert self._dmpc is not None
         flock = self.mission.flock
+        if self._plan_clock is not None and not self._paused:
+            self._plan_t += now - self._plan_clock  # the reference waits during a pause
+        self._plan_clock = now
+        if self._paused:
+            self._hold_overridden(views)
+            return
         pose_timeout = self.mission.interlocks.pose_timeout_s
         states: dict[int, FloatArray] = {}
         obstacles = list(self._mission_obstacles(now))
@@ -691,7 +821,11 @@ class Station:
     def _hold_overridden(self, views: Mapping[str, VehicleView]) -> None:
         """BRAKE: stop, then hold the stopping point against drift (wind, a push)."""
         for v in self._vehicles:
-            if v.status == Status.OVERRIDDEN and self.supervisor.action(v.vid) == Action.BRAKE:
+            braking = v.status == Status.OVERRIDDEN and (
+                v.operator_hold or self.supervisor.action(v.vid) == Action.BRAKE
+            )
+            paused = self._paused and v.status == Status.FLOCKING
+            if braking or paused:
                 pose = views[v.vid].telemetry.pose
                 if pose is None:
                     continue
@@ -735,6 +869,7 @@ class Station:
             return
         try:
             v.bridge.send_setpoint(checked.setpoint)
+            v.last_setpoint = checked.setpoint
         except (BridgeError, ValueError) as e:
             with self._errors_lock:
                 self._command_errors.append((v.vid, f"setpoint: {e}"))
@@ -834,6 +969,80 @@ class Station:
                 "errors": {str(k): v for k, v in (step.errors.items() if step else [])},
             },
             t,
+        )
+
+    def _publish_snapshot(self, now: float, views: Mapping[str, VehicleView] | None) -> None:
+        vehicles = []
+        positions: list[FloatArray] = []
+        flocking_states: list[FloatArray] = []
+        for v in self._vehicles:
+            tel = views[v.vid].telemetry if views is not None else v.bridge.telemetry()
+            pose = tel.pose
+            vehicles.append(
+                VehicleSnapshot(
+                    vehicle_id=v.vid,
+                    status=v.status.value,
+                    action=self.supervisor.action(v.vid).name,
+                    mode=tel.mode_name,
+                    armed=tel.armed,
+                    landed=tel.landed,
+                    link_ok=tel.link_ok,
+                    battery_fraction=tel.battery_fraction,
+                    pose_age_s=None if pose is None else now - pose.time_s,
+                    position_enu_m=None if pose is None else pose.position_enu_m,
+                    velocity_enu_mps=None if pose is None else pose.velocity_enu_mps,
+                    setpoint_velocity_enu_mps=(
+                        None if v.last_setpoint is None else v.last_setpoint.velocity_enu_mps
+                    ),
+                )
+            )
+            if pose is not None and v.took_off and self._airborne(v):
+                positions.append(pose.position_enu_m[:2])
+                if v.status == Status.FLOCKING:
+                    flocking_states.append(
+                        np.concatenate([pose.position_enu_m[:2], pose.velocity_enu_mps[:2]])
+                    )
+        ref = self._reference(now)
+        sep = math.inf
+        if len(positions) >= 2:
+            p = np.array(positions)
+            d = np.linalg.norm(p[:, None] - p[None, :], axis=-1)
+            d[np.diag_indices(len(positions))] = np.inf
+            sep = float(d.min())
+        err = math.nan
+        if flocking_states:
+            err = tracking_error(
+                np.array(flocking_states), ref.stacked(), q_weights(self.mission.flock)
+            )
+        step = self._last_step
+        idx = [i for i, v in enumerate(self._vehicles) if v.status == Status.FLOCKING]
+        pts = [vehicles[i].position_enu_m for i in idx]
+        edges: tuple[tuple[int, int], ...] = ()
+        if idx and all(p is not None for p in pts):
+            xy = np.array([p[:2] for p in pts if p is not None])
+            edges = tuple((idx[a], idx[b]) for a, b in graph_edges(xy, self.mission.flock.r_comm_m))
+        fence = self.mission.fence
+        self._snapshot = StationSnapshot(
+            t_s=now - self._t0,
+            mission=self.mission.settings.name,
+            phase="paused" if self._paused else self._phase,
+            vehicles=tuple(vehicles),
+            reference_position_m=ref.position_m,
+            reference_velocity_mps=ref.velocity_mps,
+            obstacles=self._mission_obstacles(now),
+            edges=edges,
+            fence_polygon_m=None if fence is None else fence.polygon_enu_m,
+            r_sep_m=self.mission.flock.r_sep_m,
+            r_comm_m=self.mission.flock.r_comm_m,
+            min_separation_m=sep,
+            tracking_error_m=err,
+            iterations=step.iterations if step else 0,
+            residual=float(step.residual) if step else 0.0,
+            compute_ms=float(step.compute_ms) if step else 0.0,
+            period_ms=1e3 * self.mission.flock.sample_time_s,
+            fallbacks=int(sum(step.fallback.values())) if step else 0,
+            missed_deadlines=self._missed,
+            events=tuple(self._recent),
         )
 
     def _mission_event(self, text: str) -> None:
