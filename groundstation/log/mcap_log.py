@@ -32,6 +32,10 @@ from typing import IO, Any, Final
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Channel as McapChannel
+from mcap.records import Message as McapMessage
+from mcap.records import Metadata as McapMetadata
+from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from groundstation import __version__
@@ -1131,6 +1135,28 @@ _READ_ERRORS: Final = (
 )
 
 
+def _read_unfinished(
+    stream: IO[bytes],
+) -> tuple[dict[str, str], dict[str, dict[int, JsonDict]]]:
+    """Metadata and step messages of an MCAP file without summary, up to where it ends."""
+    metadata: dict[str, str] = {}
+    by_topic: dict[str, dict[int, JsonDict]] = {topic: {} for topic in _STEP_TOPICS}
+    topics: dict[int, str] = {}
+    try:
+        for record in StreamReader(stream, emit_chunks=False).records:
+            if isinstance(record, McapChannel):
+                topics[record.id] = record.topic
+            elif isinstance(record, McapMetadata) and record.name == METADATA_NAME:
+                metadata = dict(record.metadata)
+            elif isinstance(record, McapMessage):
+                topic = topics.get(record.channel_id)
+                if topic in by_topic:
+                    by_topic[topic][int(record.log_time)] = json.loads(record.data)
+    except _READ_ERRORS:
+        pass  # the file ends in the middle of a record: keep what came before
+    return metadata, by_topic
+
+
 def read_flight_log(path: str | Path) -> FlightLog:
     """Read a log written by :class:`FlightLogWriter` back into arrays.
 
@@ -1139,7 +1165,8 @@ def read_flight_log(path: str | Path) -> FlightLog:
     channels are not read.
 
     Args:
-        path: The MCAP file.
+        path: The MCAP file. A file that was never finished (the writer's process died)
+            is read up to its last complete chunk.
 
     Returns:
         The run as a frozen :class:`FlightLog`.
@@ -1150,23 +1177,32 @@ def read_flight_log(path: str | Path) -> FlightLog:
         OSError: The file cannot be opened.
     """
     path = Path(path)
+    metadata: dict[str, str] = {}
+    by_topic: dict[str, dict[int, JsonDict]] = {topic: {} for topic in _STEP_TOPICS}
+    recovered = False
     with open(path, "rb") as stream:
         try:
             reader = make_reader(stream)
-            metadata: dict[str, str] = {}
             for record in reader.iter_metadata():
                 if record.name == METADATA_NAME:
                     metadata = dict(record.metadata)
-            by_topic: dict[str, dict[int, JsonDict]] = {topic: {} for topic in _STEP_TOPICS}
             for _schema, channel, message in reader.iter_messages(topics=list(_STEP_TOPICS)):
                 by_topic[channel.topic][int(message.log_time)] = json.loads(message.data)
         except _READ_ERRORS as e:
-            raise LogFormatError(f"{path}: not a readable MCAP flight log: {e}") from e
+            # No summary: a station that died before finishing the file. Read the
+            # complete chunks front to back (what the 1 s flushes put on disk).
+            stream.seek(0)
+            metadata, by_topic = _read_unfinished(stream)
+            recovered = True
+            if not by_topic[TOPIC_STATE]:
+                raise LogFormatError(f"{path}: not a readable MCAP flight log: {e}") from e
     if not by_topic[TOPIC_STATE]:
         raise LogFormatError(f"{path}: no messages on {TOPIC_STATE}; not a flight log")
     records = []
     for log_time in sorted(by_topic[TOPIC_STATE]):
         missing = [topic for topic in _STEP_TOPICS if log_time not in by_topic[topic]]
+        if missing and recovered and log_time == max(by_topic[TOPIC_STATE]):
+            break  # the last step of an unfinished file may be cut short
         if missing:
             raise LogFormatError(f"{path}: step at log time {log_time} ns lacks {missing}")
         try:

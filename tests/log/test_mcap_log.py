@@ -402,3 +402,45 @@ def test_mcap_errors_are_translated(tmp_path: Path, monkeypatch: pytest.MonkeyPa
             writer.write_step(synthetic_records()[0])
         assert isinstance(caught.value.__cause__, McapError)
         monkeypatch.undo()
+
+
+def test_a_log_whose_writer_died_is_read_up_to_its_last_flush(tmp_path: Path) -> None:
+    """A station killed mid-flight (no summary, no footer) loses at most what it had
+    not flushed: LogSink flushes each second, read_flight_log reads the complete chunks."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    path = tmp_path / "crashed.mcap"
+    code = textwrap.dedent(
+        f"""
+        import os, time
+        from groundstation.control.factory import make_controller
+        from groundstation.log.mcap_log import run_metadata
+        from groundstation.runtime.logsink import LogSink
+        from sim.runner import run_scenario
+        from sim.scenario import load_builtin
+        sc = load_builtin("paper")
+        ctl = make_controller("olfati-saber", sc.flock, sc.admm, sc.initial_state.n)
+        md = run_metadata(scenario=sc.name, controller=ctl.name, flock=sc.flock,
+                          n=sc.initial_state.n)
+        sink = LogSink({str(path)!r}, md, flush_interval_s=0.2)
+        run_scenario(sc, ctl, steps=40, on_step=sink.step)
+        deadline = time.monotonic() + 10
+        while sink.records < 40 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)  # more than one flush interval
+        os._exit(9)  # die without finishing the file
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", code], timeout=120, env=os.environ.copy())
+    assert proc.returncode == 9
+    with pytest.raises(Exception):  # noqa: B017 - the seeking reader has no summary
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            list(make_reader(f).iter_messages())
+    log = read_flight_log(path)
+    assert log.k.size == 40
+    assert log.metadata["controller"] == "olfati-saber"
