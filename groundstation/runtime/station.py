@@ -65,6 +65,8 @@ from groundstation.safety.monitors import (
 )
 
 TOPIC_VEHICLES = "/station/vehicles"
+CLAMP_REPORT_EXCESS = 0.01
+"""A setpoint clamped by more than this (relative) is reported as an interlock event."""
 TOPIC_INTERLOCKS = "/station/interlocks"
 TOPIC_CYCLE = "/station/cycle"
 TOPIC_MISSION = "/station/mission"
@@ -864,7 +866,8 @@ class Station:
     def _send(self, v: _Vehicle, setpoint: Setpoint, pose: Pose | None) -> None:
         now = self._clock()
         checked = choke(setpoint, self.mission.limits)  # the one choke point
-        self._apply(self.supervisor.record_setpoint(now, v.vid, checked))
+        if checked.replaced or checked.excess > CLAMP_REPORT_EXCESS:
+            self._apply(self.supervisor.record_setpoint(now, v.vid, checked))
         if self.supervisor.action(v.vid) >= Action.LAND and v.status != Status.OVERRIDDEN:
             return
         try:

@@ -76,12 +76,16 @@ class ChokeResult:
         replaced: The input was unusable (non-finite) and was replaced by a hover setpoint.
         reason: ``""`` when the input passed unchanged, else what was done and why, with
             numbers and units.
+        excess: How far the worst clamped component was beyond its bound, relative
+            (0.05 = 5 % over); 0 when nothing was clamped. A controller whose bound is
+            met up to rounding clamps by ~1e-12: worth doing, not worth reporting.
     """
 
     setpoint: Setpoint
     clamped: bool
     replaced: bool
     reason: str
+    excess: float = 0.0
 
 
 def _non_finite_fields(setpoint: Setpoint) -> list[str]:
@@ -120,14 +124,21 @@ def _scale_xy(x: float, y: float, bound: float) -> tuple[float, float, float]:
 
 
 def _clamp_xy(
-    vector: np.ndarray, bound: float, what: str, unit: str, out: np.ndarray, reasons: list[str]
+    vector: np.ndarray,
+    bound: float,
+    what: str,
+    unit: str,
+    out: np.ndarray,
+    reasons: list[str],
+    excess: list[float],
 ) -> None:
     x, y = float(vector[0]), float(vector[1])
     if _xy_norm(x, y) <= bound:
         return
     sx, sy, norm = _scale_xy(x, y, bound)
     out[0], out[1] = sx, sy
-    reasons.append(f"{what} {norm:.3g} {unit} > {bound:.3g} {unit}")
+    excess.append(norm / bound - 1.0)
+    reasons.append(f"{what} {norm:.4g} {unit} > {bound:.4g} {unit}")
 
 
 def _clamp_z(
@@ -139,13 +150,16 @@ def _clamp_z(
     unit: str,
     out: np.ndarray,
     reasons: list[str],
+    excess: list[float],
 ) -> None:
     if value > high:
         out[2] = high
-        reasons.append(f"{what_high} {value:.3g} {unit} > {high:.3g} {unit}")
+        excess.append(value / high - 1.0)
+        reasons.append(f"{what_high} {value:.4g} {unit} > {high:.4g} {unit}")
     elif value < low:
         out[2] = low
-        reasons.append(f"{what_low} {-value:.3g} {unit} > {-low:.3g} {unit}")
+        excess.append(value / low - 1.0)
+        reasons.append(f"{what_low} {-value:.4g} {unit} > {-low:.4g} {unit}")
 
 
 def choke(setpoint: Setpoint, limits: VehicleLimits) -> ChokeResult:
@@ -167,6 +181,7 @@ def choke(setpoint: Setpoint, limits: VehicleLimits) -> ChokeResult:
             reason="non-finite " + ", ".join(bad) + "; replaced by hover",
         )
     reasons: list[str] = []
+    excess: list[float] = []
     velocity = np.array(setpoint.velocity_enu_mps, dtype=np.float64)
     accel = np.array(setpoint.accel_enu_mps2, dtype=np.float64)
     _clamp_xy(
@@ -176,6 +191,7 @@ def choke(setpoint: Setpoint, limits: VehicleLimits) -> ChokeResult:
         "m/s",
         velocity,
         reasons,
+        excess,
     )
     _clamp_z(
         float(setpoint.velocity_enu_mps[2]),
@@ -186,6 +202,7 @@ def choke(setpoint: Setpoint, limits: VehicleLimits) -> ChokeResult:
         "m/s",
         velocity,
         reasons,
+        excess,
     )
     _clamp_xy(
         setpoint.accel_enu_mps2,
@@ -194,6 +211,7 @@ def choke(setpoint: Setpoint, limits: VehicleLimits) -> ChokeResult:
         "m/s²",
         accel,
         reasons,
+        excess,
     )
     _clamp_z(
         float(setpoint.accel_enu_mps2[2]),
@@ -204,6 +222,7 @@ def choke(setpoint: Setpoint, limits: VehicleLimits) -> ChokeResult:
         "m/s²",
         accel,
         reasons,
+        excess,
     )
     yaw = setpoint.yaw_enu_rad
     if yaw is not None and abs(yaw) > math.pi:
@@ -217,6 +236,7 @@ def choke(setpoint: Setpoint, limits: VehicleLimits) -> ChokeResult:
         clamped=True,
         replaced=False,
         reason="; ".join(reasons),
+        excess=max(excess, default=0.0),
     )
 
 

@@ -222,3 +222,14 @@ def test_limits_must_be_finite_and_positive(name: str, bad: object) -> None:
     kwargs: dict[str, object] = {"max_speed_mps": 1.0, "max_accel_mps2": 1.0, name: bad}
     with pytest.raises(ValueError, match=name):
         VehicleLimits(**kwargs)  # type: ignore[arg-type]
+
+
+def test_excess_says_how_far_beyond_its_bound_the_worst_component_was() -> None:
+    limits = VehicleLimits(max_speed_mps=2.0, max_accel_mps2=1.0)
+    sp = Setpoint(SetpointKind.VELOCITY_ACCEL, np.array([3.0, 0.0, 0.0]), np.array([0.0, 1.1, 0.0]))
+    res = choke(sp, limits)
+    assert res.clamped and res.excess == pytest.approx(0.5)
+    tiny = Setpoint(SetpointKind.VELOCITY_ACCEL, np.zeros(3), np.array([1.0 + 1e-12, 0.0, 0.0]))
+    res = choke(tiny, limits)
+    assert res.clamped and 0.0 < res.excess < 1e-9
+    assert choke(Setpoint.hover(), limits).excess == 0.0
