@@ -23,6 +23,7 @@ import concurrent.futures
 import enum
 import functools
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -209,6 +210,10 @@ class Station:
         progress_interval_s: Time between progress lines while flying.
         interactive: Wait for :meth:`proceed` before every mission step, and flock
             until :meth:`proceed` rather than for the step's duration (the dashboard).
+        pin_cpu: While flying, keep this process on one CPU (Linux). Its threads take
+            turns on the GIL anyway; on one core each hand-over is a cheap same-core
+            wake-up instead of a cross-core one, which measured the DMPC step at
+            about half the time with 10 vehicles (docs/benchmarks.md).
     """
 
     def __init__(
@@ -223,6 +228,7 @@ class Station:
         stop: threading.Event | None = None,
         progress_interval_s: float = 2.0,
         interactive: bool = False,
+        pin_cpu: bool = True,
     ) -> None:
         missing = [v.vehicle_id for v in mission.vehicles if v.vehicle_id not in bridges]
         if missing:
@@ -268,6 +274,7 @@ class Station:
         self._operator: list[Callable[[], None]] = []
         self._flock_start: float | None = None
         self._interactive = interactive
+        self._pin_cpu = pin_cpu
         self._proceed = threading.Event()
         self._phase = "idle"
         self._paused = False
@@ -285,6 +292,14 @@ class Station:
 
     def fly(self) -> FlightSummary:
         """Run the mission sequence; always ends with every airborne vehicle landing."""
+        affinity = _pin_to_one_cpu() if self._pin_cpu else None
+        try:
+            return self._fly()
+        finally:
+            if affinity is not None:
+                os.sched_setaffinity(0, affinity)
+
+    def _fly(self) -> FlightSummary:
         completed, reason = False, ""
         try:
             for step in self.mission.sequence:
@@ -1109,6 +1124,17 @@ class Station:
             v.commands.shutdown(wait=True, cancel_futures=False)
         for v in self._vehicles:
             v.bridge.close()
+
+
+def _pin_to_one_cpu() -> set[int] | None:
+    """Keep this process on its last allowed CPU; returns the previous set (or None)."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    allowed = os.sched_getaffinity(0)
+    if len(allowed) < 2:
+        return None
+    os.sched_setaffinity(0, {max(allowed)})
+    return set(allowed)
 
 
 def _vehicle_payload(
