@@ -27,7 +27,7 @@ def make_bridges(
             target_system=spec.sysid,
             autopilot=cast(Literal["ardupilot", "px4"], spec.autopilot),
             setpoint_rate_hz=mission.settings.setpoint_rate_hz,
-            pose_rate_hz=30.0,  # 3 poses a control period; more only costs GIL time
+            pose_rate_hz=30.0,  # 3 poses a control period; 50 Hz measured slower (GIL)
             link_timeout_s=link_timeout,
             signing_key=mission.signing_key,
             clock=clock,
