@@ -358,6 +358,33 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_tui(args: argparse.Namespace) -> int:
+    from groundstation.tui.launch import run_live, run_replay
+
+    if args.replay is not None:
+        run_replay(args.replay, mission=args.mission, paused=args.paused)
+        return 0
+    summary = run_live(
+        args.mission or "sitl-10", sitl=args.sitl, sitl_args=args.sitl_arg or (), log_path=args.log
+    )
+    if summary is None:
+        return 1
+    _console().print(flight_table(summary))
+    return 0 if summary.completed else 1
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from groundstation.export import export_csv
+
+    table = Table(title=f"CSV export of {args.log}")
+    for col in ("channel", "file", "rows", "columns"):
+        table.add_column(col)
+    for item in export_csv(args.log, args.csv, include_scene=args.scene):
+        table.add_row(item.topic, str(item.path), str(item.rows), str(len(item.columns)))
+    _console().print(table)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``groundstation`` command."""
     parser = argparse.ArgumentParser(
@@ -415,6 +442,27 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("scenarios", help="list the built-in scenarios")
     p.set_defaults(func=_cmd_scenarios)
+
+    p = sub.add_parser("tui", help="fly a mission with the terminal dashboard, or replay a log")
+    p.add_argument(
+        "mission",
+        nargs="?",
+        default=None,
+        help="mission file or built-in name (default sitl-10); with --replay: its fence",
+    )
+    p.add_argument("--replay", type=Path, default=None, help="replay this MCAP log instead")
+    p.add_argument("--paused", action="store_true", help="replay: start paused")
+    p.add_argument("--sitl", action="store_true", help="start the mission's vehicles simulated")
+    p.add_argument("--sitl-arg", action="append", default=None, help="an option for the simulator")
+    p.add_argument("--log", type=Path, default=None, help="write the flight as an MCAP file")
+    p.set_defaults(func=_cmd_tui)
+
+    p = sub.add_parser("export", help="write a log's channels as CSV files")
+    p.add_argument("log", type=Path, help="the MCAP flight log")
+    p.add_argument("--csv", type=Path, required=True, help="folder for the CSV files")
+    p.add_argument("--scene", action="store_true", help="also /foxglove/scene (large)")
+    p.set_defaults(func=_cmd_export)
+
     return parser
 
 

@@ -23,11 +23,11 @@ import json
 import math
 import struct
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import MappingProxyType, TracebackType
-from typing import IO, Any, Final
+from typing import IO, Any, Final, NamedTuple
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -1213,3 +1213,83 @@ def read_flight_log(path: str | Path) -> FlightLog:
         return flight_log_from_records(records, metadata)
     except ValueError as e:
         raise LogFormatError(f"{path}: steps do not form one run: {e}") from e
+
+
+# --------------------------------------------------------------------------- raw channels
+
+
+class ChannelMessage(NamedTuple):
+    """One message of any channel, decoded from JSON.
+
+    Attributes:
+        topic: The channel's topic, e.g. ``"/station/interlocks"``.
+        log_time_ns: MCAP log time, ns since the Unix epoch (``start_time_ns + t_s``).
+        payload: The decoded JSON object (read it, do not keep it across threads).
+    """
+
+    topic: str
+    log_time_ns: int
+    payload: Any
+
+
+def iter_channel_messages(
+    path: str | Path, topics: Iterable[str] | None = None
+) -> Iterator[ChannelMessage]:
+    """Every message of a log (or of some topics), decoded, in log-time order.
+
+    Unlike :func:`read_flight_log` this reads any channel, the station's event
+    channels (``/station/vehicles``, ``/station/interlocks``, ...) included, and
+    checks nothing about the layout; a log without a given topic yields nothing for it.
+
+    Args:
+        path: The MCAP file.
+        topics: Only these topics; every topic if None.
+
+    Yields:
+        One :class:`ChannelMessage` per message.
+
+    Raises:
+        LogFormatError: The file is not MCAP, is damaged, or a message is not JSON.
+        OSError: The file cannot be opened.
+    """
+    path = Path(path)
+    wanted = None if topics is None else list(topics)
+    if wanted is not None and not wanted:
+        return
+    with open(path, "rb") as stream:
+        try:
+            reader = make_reader(stream)
+            for _schema, channel, message in reader.iter_messages(
+                topics=wanted, log_time_order=True
+            ):
+                if channel.message_encoding != "json":
+                    raise LogFormatError(
+                        f"{path}: channel {channel.topic} is {channel.message_encoding!r}, "
+                        "not json"
+                    )
+                payload = json.loads(message.data)
+                yield ChannelMessage(channel.topic, int(message.log_time), payload)
+        except (*_READ_ERRORS, OSError) as e:  # a short file fails its seek: OSError
+            raise LogFormatError(f"{path}: not a readable MCAP log: {e}") from e
+
+
+def read_run_metadata(path: str | Path) -> Mapping[str, str]:
+    """The run metadata record of a log (read-only; empty if the log has none).
+
+    Raises:
+        LogFormatError: The file is not MCAP or is damaged.
+        OSError: The file cannot be opened.
+    """
+    path = Path(path)
+    metadata: dict[str, str] = {}
+    with open(path, "rb") as stream:
+        try:
+            for record in make_reader(stream).iter_metadata():
+                if record.name == METADATA_NAME:
+                    metadata = dict(record.metadata)
+        except (*_READ_ERRORS, OSError) as e:  # a short file fails its seek: OSError
+            raise LogFormatError(f"{path}: not a readable MCAP log: {e}") from e
+    return MappingProxyType(metadata)
+
+
+__all__ += ["ChannelMessage", "iter_channel_messages", "read_run_metadata"]

@@ -334,11 +334,25 @@ def test_non_mcap_file_raises_log_format_error_naming_the_path(tmp_path: Path) -
         read_flight_log(empty)
 
 
-def test_truncated_file_raises_log_format_error(tmp_path: Path) -> None:
+def test_a_truncated_file_is_read_up_to_its_last_complete_chunk(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
-    write_log(path, synthetic_records())
+    records = synthetic_records()
+    md = metadata(records[0].position_m.shape[0], 2)
+    with FlightLogWriter(path, metadata=md, start_time_ns=START_NS, chunk_size=2048) as log:
+        for r in records:
+            log.write_step(r)
+    full = read_flight_log(path)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
+    half = read_flight_log(path)
+    assert 1 <= half.k.size < full.k.size
+    np.testing.assert_array_equal(half.position_m, full.position_m[: half.k.size])
+
+
+def test_a_file_cut_before_its_first_chunk_raises_log_format_error(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    write_log(path, synthetic_records())
+    path.write_bytes(path.read_bytes()[:40])
     with pytest.raises(LogFormatError, match=str(path)):
         read_flight_log(path)
 
