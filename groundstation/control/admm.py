@@ -17,6 +17,7 @@ messages below, through a :class:`Transport`. One control step is
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -32,7 +33,7 @@ from groundstation.control.problem import (
     QpMatrices,
     consensus_linear_term,
     equality_rows,
-    inequality_rows,
+    inequality_blocks,
     linear_term_base,
     predict_states,
 )
@@ -235,28 +236,37 @@ class LocalController:
         problem, and its separation and obstacle rows are relaxed to what it achieves
         where it falls short: P_i always has a feasible point (docs/paper-notes.md).
         """
-        h, m = self._flock.horizon, self._flock.dim
+        h, m, ts = self._flock.horizon, self._flock.dim, self._flock.sample_time_s
         off = self.structure(1).polytope.offset
         vmax = off * self._flock.max_speed_mps
-        model, k = self._model, self._terminal.k
-        states = np.empty((h, model.nx))
-        inputs = np.empty((h, m))
-        x = np.asarray(state, dtype=float).copy()
-        prev = self._own_inputs
+        gain = self._terminal.k.tolist()
+        ref = np.asarray(reference_traj, dtype=float)
+
+        def kappa(x: list[float], t: int) -> list[float]:
+            # (7f): u = K (x - x_r(t)), unbounded like the QP's terminal input
+            e = [xi - ri for xi, ri in zip(x, ref[t].tolist(), strict=True)]
+            return [sum(kr * ei for kr, ei in zip(row, e, strict=True)) for row in gain]
+
+        states: list[list[float]] = []
+        inputs: list[list[float]] = []
+        x = np.asarray(state, dtype=float).tolist()
+        prev = None if self._own_inputs is None else self._own_inputs.tolist()
         for t in range(h):
             if t == h - 1:
-                u = k @ (x - reference_traj[h - 1])  # (7f), unbounded like the QP's
+                u = kappa(x, h - 1)
             else:
-                umax = off * self._input_bounds[t]
                 if prev is not None:
-                    u = prev[t + 1] if t + 1 < h - 1 else k @ (x - reference_traj[t])
+                    u = prev[t + 1] if t + 1 < h - 1 else kappa(x, t)
                 else:
-                    u = brake_input(x, self._flock)
-                u = _govern(u, x[m:], umax, vmax, self._flock.sample_time_s)
-            x = model.a @ x + model.b @ u
-            states[t] = x
-            inputs[t] = u
-        return states, inputs
+                    u = brake_input(np.asarray(x), self._flock).tolist()
+                u = _govern(u, x[m:], off * self._input_bounds[t], vmax, ts)
+            # (3): q' = q + T_s p + T_s²/2 u, p' = p + T_s u
+            q, p = x[:m], x[m:]
+            x = [qi + ts * pi + 0.5 * ts * ts * ui for qi, pi, ui in zip(q, p, u, strict=True)]
+            x += [pi + ts * ui for pi, ui in zip(p, u, strict=True)]
+            states.append(x)
+            inputs.append(u)
+        return np.array(states), np.array(inputs)
 
     def announce(
         self, k: int, state: FloatArray, reference_traj: FloatArray, neighbours: Sequence[int]
@@ -294,13 +304,13 @@ class LocalController:
             obstacle_radius_m=obstacle_radius_m,
         )
         a_eq, b_eq = equality_rows(st, self._data)
-        c, c_upper, kinds, soft = inequality_rows(st, self._data)
+        c, c_upper, kinds, soft = inequality_blocks(st, self._data)
         self._fixed = (a_eq, b_eq, c, c_upper, kinds, soft)
         self._g_base = linear_term_base(st, self._data)
         # Inputs of the announced plans (p(t+1) = p(t) + T_s u(t)): the working-set hint.
         vel = np.concatenate([x0[:, None, m:], z[:, :, m:]], axis=1)
         self._hint = (np.diff(vel, axis=1) / self._flock.sample_time_s).reshape(-1)
-        self._plans = z.copy()  # X_i: last solved plans of every member
+        self._plans = frozen_array(z)  # X_i: last solved plans of every member (read-only)
         self._z = z.copy()
         self._lam = np.zeros_like(z)  # Algorithm 1, line 4
         if self._admm.warm_start_multipliers:
@@ -332,15 +342,18 @@ class LocalController:
         self._solver_ms += sol.solve_ms
         self._solves += 1
         if sol.solved and sol.u is not None:
-            self._plans = predict_states(st, self._data.x0, sol.u)
+            plans = predict_states(st, self._data.x0, sol.u)
+            plans.setflags(write=False)  # shared (as views) by the messages below
+            self._plans = plans
             self._solved_inputs = sol.u.reshape(d, st.horizon, self._flock.dim)[0].copy()
         else:
             # Infeasible (reported and counted) although the warm plan satisfies every row
             # (numerical trouble): the vehicle falls back on the warm plan's first input.
             self._infeasible += 1
             self._solved_inputs = None
+        # Read-only views of the read-only plans: the messages share them, nobody writes.
         return [
-            PlanMessage(self.vehicle, j, self._k, self._iteration, frozen_array(self._plans[a]))
+            PlanMessage(self.vehicle, j, self._k, self._iteration, self._plans[a])
             for a, j in enumerate(self._members)
             if a > 0
         ]
@@ -349,10 +362,13 @@ class LocalController:
     def average(self, plans_of_me: Sequence[PlanMessage]) -> list[ConsensusMessage]:
         """z_i = mean of x_ii and every neighbour's plan of i (23); messages for N_i."""
         mine = [p.plan for p in plans_of_me if p.k == self._k and p.iteration == self._iteration]
-        z_i = (self._plans[0] + np.sum(mine, axis=0)) / (1 + len(mine)) if mine else self._plans[0]
+        if mine:
+            z_i = frozen_array((self._plans[0] + np.sum(mine, axis=0)) / (1 + len(mine)))
+        else:
+            z_i = self._plans[0]  # a read-only view
         self._z[0] = z_i
         return [
-            ConsensusMessage(self.vehicle, j, self._k, self._iteration, frozen_array(z_i))
+            ConsensusMessage(self.vehicle, j, self._k, self._iteration, z_i)
             for j in self._members[1:]
         ]
 
@@ -386,14 +402,25 @@ class LocalController:
         )
 
 
-def _govern(u: np.ndarray, p: np.ndarray, umax: float, vmax: float, ts: float) -> np.ndarray:
-    """``u`` scaled into ||u|| <= umax, then changed so that ||p + T_s u|| <= vmax if it can."""
-    u = _saturate(u, umax)
-    nxt = p + ts * u
-    speed = float(np.linalg.norm(nxt))
+def _govern(u: list[float], p: list[float], umax: float, vmax: float, ts: float) -> list[float]:
+    """``u`` scaled into ||u|| <= umax, then changed so that ||p + T_s u|| <= vmax if it can.
+
+    Plain floats: this runs H times per vehicle and step on m-vectors.
+    """
+    u = _saturate_list(u, umax)
+    nxt = [pi + ts * ui for pi, ui in zip(p, u, strict=True)]
+    speed = math.hypot(*nxt)
     if speed <= vmax:
         return u
-    return _saturate((nxt * (vmax / speed) - p) / ts, umax)
+    return _saturate_list(
+        [(ni * (vmax / speed) - pi) / ts for ni, pi in zip(nxt, p, strict=True)], umax
+    )
+
+
+def _saturate_list(u: list[float], limit: float) -> list[float]:
+    """Scale ``u`` into the ball of radius ``limit`` (keeps the direction)."""
+    norm = math.hypot(*u)
+    return u if norm <= limit else [ui * (limit / norm) for ui in u]
 
 
 def brake_input(state: FloatArray, flock: FlockParams) -> FloatArray:

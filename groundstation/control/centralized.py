@@ -109,7 +109,7 @@ class CentralizedController:
             obstacle_position_m=obs_pos,
             obstacle_radius_m=obs_r,
         )
-        sol = self._workspace.solve(build_qp(st, data))
+        sol = self._workspace.solve(build_qp(st, data, compact=True))
         if sol.solved and sol.u is not None:
             inputs = sol.u.reshape(n, h, m)
             self._plan = predict_states(st, x0, sol.u)

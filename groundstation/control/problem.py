@@ -37,6 +37,68 @@ class RowKind(IntEnum):
 
 
 @dataclass(frozen=True, slots=True)
+class BlockRows:
+    """C = [blkdiag(B, …, B); D] kept compact: one block of rows per member, then D.
+
+    The polygon rows (7d), (7e) are the same block B on every member's inputs; only
+    the coupling rows D (separation, obstacles) are stored in full. Behaves like the
+    dense (ni, nv) matrix for ``@`` a vector, row indexing and ``np.asarray``.
+
+    Attributes:
+        block: (r, nu) rows B on one member's variables.
+        members: Number d of members (blocks on the diagonal).
+        dense: (k, d·nu) the rows after the blocks.
+    """
+
+    block: FloatArray
+    members: int
+    dense: FloatArray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(ni, nv) of the dense matrix."""
+        return (
+            self.members * self.block.shape[0] + self.dense.shape[0],
+            self.members * self.block.shape[1],
+        )
+
+    def __matmul__(self, u: np.ndarray) -> FloatArray:
+        """C u for one (nv,) vector."""
+        d, (r, nu) = self.members, self.block.shape
+        out = np.empty(self.shape[0])
+        np.matmul(np.reshape(u, (d, nu)), self.block.T, out=out[: d * r].reshape(d, r))
+        np.matmul(self.dense, u, out=out[d * r :])
+        return out
+
+    def __getitem__(self, index: np.ndarray) -> FloatArray:
+        """Dense rows ``index`` (integer indices or a boolean mask), (k, nv)."""
+        idx = np.asarray(index)
+        if idx.dtype == bool:
+            idx = np.flatnonzero(idx)
+        d, (r, nu) = self.members, self.block.shape
+        out = np.zeros((idx.size, d * nu))
+        in_block = idx < d * r
+        at = np.flatnonzero(in_block)
+        member, row = np.divmod(idx[at], r)
+        out[at[:, None], member[:, None] * nu + np.arange(nu)] = self.block[row]
+        out[~in_block] = self.dense[idx[~in_block] - d * r]
+        return out
+
+    def toarray(self) -> FloatArray:
+        """The dense (ni, nv) matrix."""
+        d, (r, nu) = self.members, self.block.shape
+        out = np.zeros(self.shape)
+        for a in range(d):
+            out[a * r : (a + 1) * r, a * nu : (a + 1) * nu] = self.block
+        out[d * r :] = self.dense
+        return out
+
+    def __array__(self, dtype: np.dtype | None = None, copy: bool | None = None) -> np.ndarray:
+        """The dense matrix, for ``np.asarray`` (always a new array)."""
+        return self.toarray() if dtype is None else self.toarray().astype(dtype)
+
+
+@dataclass(frozen=True, slots=True)
 class QpMatrices:
     """A convex QP ½UᵀHU + gᵀU, A_eq U = b_eq, C U <= c_upper.
 
@@ -45,7 +107,7 @@ class QpMatrices:
         g: (nv,) linear term.
         a_eq: (ne, nv) equality matrix (terminal inputs (7f)).
         b_eq: (ne,) equality right-hand side.
-        c: (ni, nv) inequality matrix.
+        c: (ni, nv) inequality matrix, dense or compact (:class:`BlockRows`).
         c_upper: (ni,) inequality right-hand side.
         row_kind: (ni,) :class:`RowKind` of every inequality row.
         soft: (ni,) rows the solver may violate at a (quadratic) penalty; empty = none.
@@ -55,7 +117,7 @@ class QpMatrices:
     g: FloatArray
     a_eq: FloatArray
     b_eq: FloatArray
-    c: FloatArray
+    c: FloatArray | BlockRows
     c_upper: FloatArray
     row_kind: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
     soft: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
@@ -161,6 +223,14 @@ class ProblemStructure:
         return frozen_array(qbar), frozen_array(rbar)
 
     @cached_property
+    def _linear_maps(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(ΦᵀQ̄Γ, Q̄Γ, ΦᵀΓ): g's base is 2w(x0ᵀΦᵀQ̄Γ - X_rᵀQ̄Γ) + ρ x0ᵀΦᵀΓ per member."""
+        phi, gamma = self.condensed
+        qbar, _ = self.stage_weight_blocks
+        q_gamma = qbar @ gamma
+        return frozen_array(phi.T @ q_gamma), frozen_array(q_gamma), frozen_array(phi.T @ gamma)
+
+    @cached_property
     def hessian(self) -> FloatArray:
         """H of the augmented cost (10), block diagonal over members."""
         _, gamma = self.condensed
@@ -215,6 +285,69 @@ class ProblemStructure:
             free = k.copy()
         return frozen_array(rows), frozen_array(free)
 
+    @cached_property
+    def _member_polygon_rows(self) -> tuple[FloatArray, FloatArray, np.ndarray]:
+        """(7d) then (7e) of one member: rows on U_l, bounds without Φx0's part, kinds."""
+        vel_rows, _ = self._velocity_rows
+        in_rows, in_upper = self._input_rows
+        vel_upper = np.full(vel_rows.shape[0], self.polytope.offset * self.max_speed_mps)
+        kinds = np.concatenate(
+            [
+                np.full(vel_rows.shape[0], RowKind.VELOCITY, dtype=np.int8),
+                np.full(in_rows.shape[0], RowKind.INPUT, dtype=np.int8),
+            ]
+        )
+        kinds.setflags(write=False)
+        return (
+            frozen_array(np.vstack([vel_rows, in_rows])),
+            frozen_array(np.concatenate([vel_upper, in_upper])),
+            kinds,
+        )
+
+    @cached_property
+    def equality_matrix(self) -> FloatArray:
+        """A_eq of (7f) for every member (block diagonal); only b_eq depends on the data."""
+        m, nu = self.model.dim, self.nu
+        rows, _ = self._terminal_rows
+        a_eq = np.zeros((self.members * m, self.nv))
+        for a in range(self.members):
+            a_eq[a * m : (a + 1) * m, a * nu : (a + 1) * nu] = rows
+        return frozen_array(a_eq)
+
+    @cached_property
+    def _pair_members(self) -> tuple[np.ndarray, np.ndarray]:
+        """Member indices (a, b) of :attr:`pairs` as two (P,) arrays."""
+        pairs = np.array(self.pairs, dtype=np.intp).reshape(-1, 2)
+        return pairs[:, 0].copy(), pairs[:, 1].copy()
+
+    @cached_property
+    def _polygon_layout(self) -> tuple[np.ndarray, np.ndarray]:
+        """(row_kind, soft) of the polygon rows of every member."""
+        _, _, kinds = self._member_polygon_rows
+        all_kinds = np.tile(kinds, self.members)
+        soft = np.zeros(all_kinds.size, dtype=bool)
+        all_kinds.setflags(write=False)
+        soft.setflags(write=False)
+        return all_kinds, soft
+
+    @cached_property
+    def _pair_separation(self) -> FloatArray:
+        """(P, H) separation r required of every pair at t = 1..H."""
+        return frozen_array(np.tile(self.r_sep_m, (len(self.pairs), 1)))
+
+    @cached_property
+    def _coupling_layouts(self) -> dict[int, _CouplingLayout]:
+        """Memo of the (immutable) coupling-row layouts by number of obstacles."""
+        return {}
+
+    def _coupling_layout(self, n_obstacles: int) -> _CouplingLayout:
+        """Which member faces which point in each group of coupling rows (6), (16)."""
+        layout = self._coupling_layouts.get(n_obstacles)
+        if layout is None:
+            layout = _CouplingLayout.of(self, n_obstacles)
+            self._coupling_layouts[n_obstacles] = layout
+        return layout
+
 
 @dataclass(frozen=True, slots=True)
 class ProblemData:
@@ -250,14 +383,13 @@ def linear_term(structure: ProblemStructure, data: ProblemData) -> FloatArray:
 
 def linear_term_base(structure: ProblemStructure, data: ProblemData) -> FloatArray:
     """(d, H·m) part of g fixed within a step: Γᵀ(2w Q̄ (Φx0 - X_r) + ρ Φx0)."""
-    phi, gamma = structure.condensed
-    qbar, _ = structure.stage_weight_blocks
-    free = data.x0 @ phi.T  # (d, H·2m)
+    tracking_x0, tracking_ref, consensus_x0 = structure._linear_maps
     weights = np.asarray(structure.weights)[:, None]
-    rhs = 2.0 * weights * ((free - data.reference[1:].reshape(1, -1)) @ qbar)
+    tracking = data.x0 @ tracking_x0 - data.reference[1:].reshape(-1) @ tracking_ref
+    base = (2.0 * weights) * tracking
     if structure.rho > 0.0:
-        rhs += structure.rho * free
-    return rhs @ gamma
+        base += structure.rho * (data.x0 @ consensus_x0)
+    return base
 
 
 def consensus_linear_term(
@@ -272,143 +404,278 @@ def consensus_linear_term(
 
 
 def equality_rows(structure: ProblemStructure, data: ProblemData) -> tuple[FloatArray, FloatArray]:
-    """(A_eq, b_eq) of the terminal inputs (7f) for every member."""
-    m, h = structure.model.dim, structure.horizon
-    rows, free = structure._terminal_rows
-    a_eq = np.zeros((structure.members * m, structure.nv))
-    b_eq = np.empty(structure.members * m)
-    g = structure.terminal.g
-    xr_prev = data.reference[h - 1]
-    for a in range(structure.members):
-        a_eq[a * m : (a + 1) * m, a * structure.nu : (a + 1) * structure.nu] = rows
-        b_eq[a * m : (a + 1) * m] = free @ data.x0[a] + g @ xr_prev
-    return a_eq, b_eq
+    """(A_eq, b_eq) of the terminal inputs (7f) for every member.
+
+    A_eq is the structure's cached (read-only) matrix; b_eq = (Φ's part) x0 + G x_r(H-1).
+    """
+    _, free = structure._terminal_rows
+    xr_prev = data.reference[structure.horizon - 1]
+    b_eq = (data.x0 @ free.T + structure.terminal.g @ xr_prev).reshape(-1)
+    return structure.equality_matrix, b_eq
 
 
 def inequality_rows(
     structure: ProblemStructure, data: ProblemData
 ) -> tuple[FloatArray, FloatArray, np.ndarray, np.ndarray]:
-    """(C, c_upper, row_kind, soft) for (7d), (7e)/(13), (6)/(14) and (16).
+    """(C, c_upper, row_kind, soft) for (7d), (7e)/(13), (6)/(14) and (16), C dense.
 
     The separation and obstacle rows are the half-spaces ηᵀ(q_a - q_b) >= r with η
     the unit direction between the linearisation plans: an inner approximation.
+
+    Row order: the polygons of each member ((7d) then (7e)); the separation rows, H
+    per pair (t = 1..H; in the split modes, the own halves of every pair first); H
+    per obstacle and member; then all soft rows, in the same order.
     """
-    h, nu = structure.horizon, structure.nu
+    c, upper, kinds, soft = inequality_blocks(structure, data)
+    return c.toarray(), upper, kinds, soft
+
+
+def inequality_blocks(
+    structure: ProblemStructure, data: ProblemData
+) -> tuple[BlockRows, FloatArray, np.ndarray, np.ndarray]:
+    """:func:`inequality_rows` with C compact: the polygon block once, then the rest."""
+    h, nu, nv, d = structure.horizon, structure.nu, structure.nv, structure.members
     gamma_q, _, phi_q, _ = structure._selectors
-    vel_rows, vel_free = structure._velocity_rows
-    in_rows, in_upper = structure._input_rows
-    offset = structure.polytope.offset
-    d = structure.members
-    blocks: list[np.ndarray] = []
-    uppers: list[np.ndarray] = []
-    kinds: list[np.ndarray] = []
-    softs: list[np.ndarray] = []
+    _, vel_free = structure._velocity_rows
+    poly_rows, poly_upper, _ = structure._member_polygon_rows
+    x0 = data.x0
+    relaxed = np.arange(1, h + 1) >= structure.relax_from_step
+    free_q = np.einsum("tmx,ax->atm", phi_q, x0)  # input-free positions, (d, H, m)
 
-    for a in range(d):
-        block = np.zeros((vel_rows.shape[0] + in_rows.shape[0], structure.nv))
-        block[: vel_rows.shape[0], a * nu : (a + 1) * nu] = vel_rows
-        block[vel_rows.shape[0] :, a * nu : (a + 1) * nu] = in_rows
-        blocks.append(block)
-        uppers.append(
-            np.concatenate([offset * structure.max_speed_mps - vel_free @ data.x0[a], in_upper])
+    rp = poly_rows.shape[0]
+    member_upper = np.empty((d, rp))
+    member_upper[:] = poly_upper
+    member_upper[:, : vel_free.shape[0]] -= x0 @ vel_free.T  # (7d): v̄ minus Φx0's speed
+    poly_kinds_all, poly_soft = structure._polygon_layout
+    grp = _coupling_groups(structure, data, free_q, gamma_q)
+    if grp is None:
+        return (
+            BlockRows(poly_rows, d, np.zeros((0, nv))),
+            member_upper.reshape(-1),
+            poly_kinds_all.copy(),
+            poly_soft.copy(),
         )
-        kinds.append(
-            np.concatenate(
-                [
-                    np.full(vel_rows.shape[0], RowKind.VELOCITY, dtype=np.int8),
-                    np.full(in_rows.shape[0], RowKind.INPUT, dtype=np.int8),
-                ]
-            )
+    rows, upper, kinds, soft = _group_rows(grp, d, nu, relaxed)
+    return (
+        BlockRows(poly_rows, d, rows),
+        np.concatenate([member_upper.reshape(-1), upper]),
+        np.concatenate([poly_kinds_all, kinds]),
+        np.concatenate([poly_soft, soft]),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class _CouplingLayout:
+    """Index arrays of the coupling rows: groups of H rows, the pairs' then the obstacles'.
+
+    Group g is member ``member[g]`` against point ``other[g]`` of [plans; obstacles]
+    (the pair's other member b < d, or obstacle o at d + o), for obstacle o and member
+    a in the order (o, a).
+
+    Attributes:
+        member: (G,) member a of each group.
+        other: (G,) index of the other point.
+        members: (G, 2) members of the two terms of each group's rows.
+        signs: (G, 2) signs of the terms (0: no second term).
+        second: groups with a second term.
+        row_kind: (G·H,) kind of every row.
+    """
+
+    member: np.ndarray
+    other: np.ndarray
+    members: np.ndarray
+    signs: np.ndarray
+    second: np.ndarray
+    row_kind: np.ndarray
+
+    @staticmethod
+    def of(structure: ProblemStructure, n_obstacles: int) -> _CouplingLayout:
+        """The layout of ``structure`` with ``n_obstacles`` obstacles."""
+        d, h = structure.members, structure.horizon
+        pa, pb = structure._pair_members
+        obs_member = np.arange(n_obstacles * d) % d
+        member = np.concatenate([pa, obs_member])
+        other = np.concatenate([pb, d + np.arange(n_obstacles * d) // d])
+        signs = np.zeros((member.size, 2))
+        signs[:, 0] = 1.0
+        signs[: pa.size, 1] = -1.0  # (6): ηᵀ(q_a - q_b) >= r
+        kind = np.full(member.size, RowKind.OBSTACLE, dtype=np.int8)
+        kind[: pa.size] = RowKind.SEPARATION
+        layout = _CouplingLayout(
+            member=member,
+            other=other,
+            members=np.stack([member, np.concatenate([pb, obs_member])], axis=1),
+            signs=signs,
+            second=np.flatnonzero(signs[:, 1]),
+            row_kind=np.repeat(kind, h),
         )
-        softs.append(np.zeros(block.shape[0], dtype=bool))
-
-    # Free (input-independent) positions of every member over t = 1..H: (d, H, m).
-    free_q = np.einsum("tmx,ax->atm", phi_q, data.x0)
-    plan = data.plan_position_m
-    r_sep = np.asarray(structure.r_sep_m)
-
-    relaxed_steps = np.arange(1, h + 1) >= structure.relax_from_step
-
-    def emit(
-        block: np.ndarray, const: np.ndarray, r: np.ndarray, achieved: np.ndarray, kind: RowKind
-    ) -> None:
-        """Rows ``block U + const >= r``, stored as ``-block U <= const - r``.
-
-        At relaxed steps the hard bound is min(r, what the linearisation plan achieves),
-        so that plan stays feasible there, and a soft row asks for the full r.
-        """
-        # Where the plan falls short of r (by more than solver tolerance), ask for 1 mm
-        # less than it achieves: strictly feasible, no degenerate vertex. Where it meets
-        # r, keep r: a relaxation there would let separations creep down.
-        short_of = (achieved < r - _PLAN_TOLERANCE_M) & relaxed_steps
-        r_hard = np.where(short_of, achieved - 1e-3, r)
-        blocks.append(-block)
-        uppers.append(const - r_hard)
-        kinds.append(np.full(block.shape[0], kind, dtype=np.int8))
-        softs.append(np.zeros(block.shape[0], dtype=bool))
-        short = r_hard < r - 1e-12
-        if short.any():
-            blocks.append(-block[short])
-            uppers.append((const - r)[short])
-            kinds.append(np.full(int(short.sum()), kind, dtype=np.int8))
-            softs.append(np.ones(int(short.sum()), dtype=bool))
-
-    for a, b in structure.pairs:
-        eta = _unit_rows(plan[a] - plan[b], fallback=free_q[a] - free_q[b])  # (H, m)
-        coeff = np.einsum("tm,tmv->tv", eta, gamma_q)  # ηᵀ S_q Γ_t, (H, H·m)
-        achieved = np.einsum("tm,tm->t", eta, plan[a] - plan[b])
-        if structure.split_separation or structure.own_half:
-            # Halves of the split at the plans' midpoint c: ηᵀ(q_a - c) >= r/2 for a (the
-            # controller's own vehicle) and, when split, -ηᵀ(q_b - c) >= r/2 for b.
-            mid = np.einsum("tm,tm->t", eta, 0.5 * (plan[a] + plan[b]))
-            halves = [(a, 1.0, np.einsum("tm,tm->t", eta, free_q[a]) - mid)]
-            if structure.split_separation:
-                halves.append((b, -1.0, mid - np.einsum("tm,tm->t", eta, free_q[b])))
-            for member, sign, const in halves:
-                half = np.zeros((h, structure.nv))
-                half[:, member * nu : (member + 1) * nu] = sign * coeff
-                emit(half, const, 0.5 * r_sep, 0.5 * achieved, RowKind.SEPARATION)
-            if structure.split_separation:
-                continue
-        # (6): ηᵀ(q_a - q_b) >= r
-        pair = np.zeros((h, structure.nv))
-        pair[:, a * nu : (a + 1) * nu] = coeff
-        pair[:, b * nu : (b + 1) * nu] = -coeff
-        emit(
-            pair,
-            np.einsum("tm,tm->t", eta, free_q[a] - free_q[b]),
-            r_sep,
-            achieved,
-            RowKind.SEPARATION,
-        )
-
-    n_obs = data.obstacle_position_m.shape[0]
-    for o in range(n_obs):
-        q_o = data.obstacle_position_m[o]
-        for a in range(d):
-            eta = _unit_rows(plan[a] - q_o, fallback=free_q[a] - q_o)
-            coeff = np.einsum("tm,tmv->tv", eta, gamma_q)
-            block = np.zeros((h, structure.nv))
-            block[:, a * nu : (a + 1) * nu] = coeff
-            # (16): ηᵀ(q_a - q_o) >= r_o
-            achieved = np.einsum("tm,tm->t", eta, plan[a] - q_o)
-            radius = np.full(h, data.obstacle_radius_m[o])
-            emit(
-                block,
-                np.einsum("tm,tm->t", eta, free_q[a] - q_o),
-                radius,
-                achieved,
-                RowKind.OBSTACLE,
-            )
-
-    c = np.vstack(blocks) if blocks else np.zeros((0, structure.nv))
-    return c, np.concatenate(uppers), np.concatenate(kinds), np.concatenate(softs)
+        for arr in (layout.member, layout.other, layout.members, layout.signs, layout.second):
+            arr.setflags(write=False)
+        layout.row_kind.setflags(write=False)
+        return layout
 
 
-def build_qp(structure: ProblemStructure, data: ProblemData) -> QpMatrices:
-    """The whole QP of Problem 2 (or Problem 1) for one instance, from scratch."""
+@dataclass(frozen=True, slots=True)
+class _RowGroups:
+    """G groups of H rows ``Σ_terms sign·coeff U_member + const >= r`` (one per t).
+
+    Attributes:
+        members: (G, 2) member of each term.
+        signs: (G, 2) sign of each term (0: absent).
+        second: groups whose second term is present.
+        row_kind: (G·H,) kind of every row.
+        coeff: (G, H, H·m) ηᵀ S_q Γ_t.
+        const: (G, H) input-free part.
+        r: (G, H) required distance.
+        achieved: (G, H) what the linearisation plan achieves.
+    """
+
+    members: np.ndarray
+    signs: np.ndarray
+    second: np.ndarray
+    row_kind: np.ndarray
+    coeff: np.ndarray
+    const: np.ndarray
+    r: np.ndarray
+    achieved: np.ndarray
+
+
+def _group_rows(
+    grp: _RowGroups, d: int, nu: int, relaxed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, upper, kind, soft) of ``grp``: G·H hard rows, then the soft rows.
+
+    Rows ``block U + const >= r`` are stored as ``-block U <= const - r``.
+    """
+    n_groups, h = grp.const.shape
+    r_hard, short = _relaxed_bounds(grp.r, grp.achieved, relaxed)
+    blocks = np.zeros((n_groups, h, d, nu))
+    blocks[np.arange(n_groups), :, grp.members[:, 0]] = -grp.signs[:, 0, None, None] * grp.coeff
+    at = grp.second
+    if at.size:
+        blocks[at, :, grp.members[at, 1]] = -grp.signs[at, 1, None, None] * grp.coeff[at]
+    rows = blocks.reshape(n_groups * h, d * nu)
+    upper = (grp.const - r_hard).reshape(-1)
+    flat_short = short.reshape(-1)
+    if not flat_short.any():
+        return rows, upper, grp.row_kind, np.zeros(rows.shape[0], dtype=bool)
+    hard = np.zeros(rows.shape[0], dtype=bool)
+    return (
+        np.concatenate([rows, rows[flat_short]]),
+        np.concatenate([upper, (grp.const - grp.r)[short]]),
+        np.concatenate([grp.row_kind, grp.row_kind[flat_short]]),
+        np.concatenate([hard, ~hard[flat_short]]),
+    )
+
+
+def _coupling_groups(
+    structure: ProblemStructure, data: ProblemData, free_q: np.ndarray, gamma_q: np.ndarray
+) -> _RowGroups | None:
+    """(6)/(14) for every pair, then (16) for every obstacle and member, in one batch.
+
+    Each group is a member a against another point o over t = 1..H (the pair's other
+    member, or an obstacle): ηᵀ(q_a - q_o) >= r with η the unit direction between
+    their plans. None if there are neither pairs nor obstacles.
+    """
+    plan, obstacles = data.plan_position_m, data.obstacle_position_m
+    n_obs = obstacles.shape[0]
+    if not structure.pairs and n_obs == 0:
+        return None
+    layout = structure._coupling_layout(n_obs)
+    points = np.concatenate([plan, obstacles]) if n_obs else plan  # (d + n_o, H, m)
+    frees = np.concatenate([free_q, obstacles]) if n_obs else free_q
+    diff = plan[layout.member] - points[layout.other]  # (G, H, m)
+    free_diff = free_q[layout.member] - frees[layout.other]
+    eta = _unit_rows(diff, fallback=free_diff)
+    coeff = np.matmul(eta[:, :, None, :], gamma_q)[:, :, 0]  # ηᵀ S_q Γ_t, (G, H, H·m)
+    achieved = np.einsum("gtm,gtm->gt", eta, diff)
+    const = np.einsum("gtm,gtm->gt", eta, free_diff)
+    n_pairs = len(structure.pairs)
+    r = np.empty(achieved.shape)
+    r[:n_pairs] = structure._pair_separation
+    r[n_pairs:] = np.repeat(data.obstacle_radius_m, structure.members)[:, None]
+    grp = _RowGroups(
+        layout.members, layout.signs, layout.second, layout.row_kind, coeff, const, r, achieved
+    )
+    if structure.split_separation or structure.own_half:
+        return _split_pairs(structure, grp, eta, plan, free_q)
+    return grp
+
+
+def _split_pairs(
+    structure: ProblemStructure,
+    grp: _RowGroups,
+    eta: np.ndarray,
+    plan: np.ndarray,
+    free_q: np.ndarray,
+) -> _RowGroups:
+    """``grp`` with each pair's groups replaced by the halves of its split (and the pair).
+
+    Halves of the split at the plans' midpoint c: ηᵀ(q_a - c) >= r/2 for a (the
+    controller's own vehicle) and, when split, -ηᵀ(q_b - c) >= r/2 for b; with
+    ``own_half`` the coupled rows (6) as well. Row order: the own halves of every
+    pair, then the other halves (or the coupled rows), then the obstacles.
+    """
+    h = structure.horizon
+    pa, pb = structure._pair_members
+    n = pa.size
+    e = eta[:n]
+    mid = np.einsum("ptm,ptm->pt", e, 0.5 * (plan[pa] + plan[pb]))
+    own = np.einsum("ptm,ptm->pt", e, free_q[pa]) - mid
+    half_r, half_achieved = 0.5 * grp.r[:n], 0.5 * grp.achieved[:n]
+    pair_members = grp.members[:n]
+    parts = [(pair_members, (1.0, 0.0), own, half_r, half_achieved)]
+    if structure.split_separation:
+        other = mid - np.einsum("ptm,ptm->pt", e, free_q[pb])
+        parts.append((pair_members[:, ::-1], (-1.0, 0.0), other, half_r, half_achieved))
+    else:
+        parts.append((pair_members, (1.0, -1.0), grp.const[:n], grp.r[:n], grp.achieved[:n]))
+    signs = np.concatenate([np.tile(p[1], (n, 1)) for p in parts] + [grp.signs[n:]])
+
+    def joined(i: int, rest: np.ndarray) -> np.ndarray:
+        return np.concatenate([p[i] for p in parts] + [rest])
+
+    return _RowGroups(
+        members=joined(0, grp.members[n:]),
+        signs=signs,
+        second=np.flatnonzero(signs[:, 1]),
+        row_kind=np.concatenate([grp.row_kind[: n * h], grp.row_kind]),
+        coeff=np.concatenate([grp.coeff[:n], grp.coeff]),
+        const=joined(2, grp.const[n:]),
+        r=joined(3, grp.r[n:]),
+        achieved=joined(4, grp.achieved[n:]),
+    )
+
+
+def _relaxed_bounds(
+    r: np.ndarray, achieved: np.ndarray, relaxed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(hard bound, soft row wanted) of rows asking for ``r`` (both shaped like ``r``).
+
+    At relaxed steps the hard bound is min(r, what the linearisation plan achieves),
+    so that plan stays feasible there, and a soft row asks for the full r.
+    """
+    # Where the plan falls short of r (by more than solver tolerance), ask for 1 mm
+    # less than it achieves: strictly feasible, no degenerate vertex. Where it meets
+    # r, keep r: a relaxation there would let separations creep down.
+    short_of = (achieved < r - _PLAN_TOLERANCE_M) & relaxed
+    r_hard = np.where(short_of, achieved - 1e-3, r)
+    return r_hard, r_hard < r - 1e-12
+
+
+def build_qp(
+    structure: ProblemStructure, data: ProblemData, *, compact: bool = False
+) -> QpMatrices:
+    """The whole QP of Problem 2 (or Problem 1) for one instance, from scratch.
+
+    Args:
+        structure: The fixed part of the problem.
+        data: This instance's numbers.
+        compact: C as :class:`BlockRows` (for the solver) rather than a dense matrix.
+    """
     a_eq, b_eq = equality_rows(structure, data)
-    c, c_upper, kinds, soft = inequality_rows(structure, data)
+    blocks, c_upper, kinds, soft = inequality_blocks(structure, data)
+    c = blocks if compact else blocks.toarray()
     return QpMatrices(
         h=structure.hessian,
         g=linear_term(structure, data),
@@ -430,13 +697,15 @@ def predict_states(structure: ProblemStructure, x0: FloatArray, u: FloatArray) -
 
 
 def _unit_rows(diff: np.ndarray, *, fallback: np.ndarray) -> np.ndarray:
-    """Row-wise unit vectors of ``diff``; rows of (near) zero length use ``fallback``,
-    and if that is zero too, the x axis."""
-    norm = np.linalg.norm(diff, axis=1, keepdims=True)
+    """Unit vectors of ``diff`` along its last axis; vectors of (near) zero length use
+    ``fallback``, and if that is zero too, the x axis."""
+    norm = np.sqrt(np.einsum("...m,...m->...", diff, diff))[..., None]
+    if (norm > 1e-9).all():
+        return diff / norm
     fb = np.asarray(fallback, dtype=float)
-    fb_norm = np.linalg.norm(fb, axis=1, keepdims=True)
+    fb_norm = np.linalg.norm(fb, axis=-1, keepdims=True)
     axis = np.zeros_like(fb)
-    axis[:, 0] = 1.0
+    axis[..., 0] = 1.0
     fb_unit = np.where(fb_norm > 1e-9, fb / np.where(fb_norm > 1e-9, fb_norm, 1.0), axis)
     return np.where(norm > 1e-9, diff / np.where(norm > 1e-9, norm, 1.0), fb_unit)
 

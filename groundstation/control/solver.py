@@ -11,6 +11,19 @@ the violated ones until none is. A solution of the restricted QP that satisfies
 all rows is the solution of the full QP (the restricted QP is a relaxation), so
 this is exact, not an approximation; and if the restricted QP is infeasible, so
 is the full one.
+
+Soft rows: a soft row in the working set gets a slack s >= 0 with the exact penalty
+μ s + s²/2; a soft row outside it has s = 0 (it is satisfied, or it is added). With
+the multiplier μ on s >= 0 that extends the restricted KKT point to the full problem,
+so the exactness argument above holds for soft rows too.
+
+The DAQP backend solves the least-distance form of the restricted QP: with the
+Cholesky factor H = L Lᵀ (block by block, H is block diagonal over members) and
+v = Lᵀ u, the cost is ½‖v‖² + (L⁻¹g)ᵀv and a row c u <= b is (c L⁻ᵀ) v <= b.
+DAQP does this transformation itself for a dense H, for every row it is given, at
+every setup or update of the rows; given H = I it skips it. Doing it here means once
+per H (the factor) and once per row and step (rows of the working set only, cached),
+so between ADMM iterations nothing but f changes.
 """
 
 from __future__ import annotations
@@ -21,14 +34,17 @@ from enum import StrEnum
 from typing import Any, Literal, Protocol
 
 import numpy as np
+import scipy.linalg
 
-from groundstation.control.problem import QpMatrices
+from groundstation.control.problem import BlockRows, QpMatrices
 from groundstation.control.types import FloatArray
 from groundstation.errors import ModelError
 
 Backend = Literal["proxsuite", "daqp"]
 _INF = 1e20
 SOFT_PENALTY = 1e5  # μ of the exact penalty of soft rows, per m of violation
+_DAQP_EQUALITY = 5  # DAQP sense flag of an equality row (active and immutable)
+_DAQP_ACTIVE = 1  # DAQP sense flag of a row in the starting active set
 
 
 class SolveStatus(StrEnum):
@@ -50,7 +66,7 @@ class QpSolution:
         rounds: Constraint-generation rounds (restricted solves).
         working_rows: Inequality rows in the final working set.
         solve_ms: Wall time of the whole call in milliseconds.
-        max_violation: Largest violation of any row of the full QP at ``u``.
+        max_violation: Largest violation of any hard row of the full QP at ``u``.
     """
 
     status: SolveStatus
@@ -68,18 +84,109 @@ class QpSolution:
 
 
 class _Restricted(Protocol):
-    """Solves min ½uᵀHu + gᵀu, A u = b, C u <= c for a subset of C's rows."""
+    """Solves min ½uᵀHu + gᵀu, A u = b, C u <= c for a subset of C's rows.
+
+    ``soft`` marks the rows of ``rows`` that get a slack (see the module docstring).
+    """
 
     def solve(
-        self, qp: QpMatrices, rows: np.ndarray, warm: np.ndarray | None
+        self, qp: QpMatrices, rows: np.ndarray, soft: np.ndarray
     ) -> tuple[SolveStatus, np.ndarray | None, int]: ...
+
+
+def block_size(h: np.ndarray) -> int:
+    """Size b of the finest partition of ``h`` into equal diagonal blocks (nv if none).
+
+    Off-diagonal blocks must be exactly zero; the local problems' H is block diagonal
+    over members (b = H·m).
+    """
+    nv = int(h.shape[0])
+    nonzero = h != 0.0
+    for b in range(1, nv):
+        if nv % b:
+            continue
+        nb = nv // b
+        coupled = nonzero.reshape(nb, b, nb, b).any(axis=(1, 3))
+        np.fill_diagonal(coupled, False)
+        if not coupled.any():
+            return b
+    return nv
+
+
+class LdpFactor:
+    """H = L Lᵀ of a block-diagonal H and the change of variables v = Lᵀ u.
+
+    Args:
+        h: (nv, nv) symmetric positive-definite Hessian.
+
+    Raises:
+        ModelError: If ``h`` is not positive definite.
+    """
+
+    def __init__(self, h: np.ndarray) -> None:
+        nv = int(h.shape[0])
+        b = block_size(h)
+        nb = nv // b
+        idx = np.arange(nb)
+        blocks = np.asarray(h).reshape(nb, b, nb, b)[idx, :, idx, :]  # (nb, b, b)
+        linv = np.empty_like(blocks)
+        eye = np.eye(b)
+        for j in range(nb):
+            try:
+                low = scipy.linalg.cholesky(blocks[j], lower=True)
+            except np.linalg.LinAlgError as e:
+                raise ModelError("QP Hessian is not positive definite") from e
+            linv[j] = scipy.linalg.solve_triangular(low, eye, lower=True)
+        self.nv, self.block, self.blocks = nv, b, nb
+        self._linv = linv  # L⁻¹ per block
+        self._linv_t = np.ascontiguousarray(linv.transpose(0, 2, 1))  # L⁻ᵀ per block
+
+    def rows(self, c: np.ndarray) -> np.ndarray:
+        """(k, nv) rows ``c`` in v: c L⁻ᵀ."""
+        k = c.shape[0]
+        per_block = np.asarray(c).reshape(k, self.blocks, self.block).transpose(1, 0, 2)
+        return np.matmul(per_block, self._linv_t).transpose(1, 0, 2).reshape(k, self.nv)
+
+    def linear(self, g: np.ndarray) -> np.ndarray:
+        """(nv,) linear term in v: L⁻¹ g."""
+        return np.einsum("jab,jb->ja", self._linv, g.reshape(self.blocks, self.block)).reshape(
+            self.nv
+        )
+
+    def block_inverse_t(self, j: int) -> np.ndarray:
+        """(b, b) L_j⁻ᵀ of diagonal block j."""
+        return self._linv_t[j]
+
+    def back(self, v: np.ndarray) -> np.ndarray:
+        """(nv,) u = L⁻ᵀ v."""
+        return np.einsum("jab,jb->ja", self._linv_t, v.reshape(self.blocks, self.block)).reshape(
+            self.nv
+        )
+
+
+def _rows_in_v(factor: LdpFactor, c: FloatArray | BlockRows, rows: np.ndarray) -> FloatArray:
+    """Rows ``rows`` of C in v (c L⁻ᵀ); block rows touch only their member's factor."""
+    if not isinstance(c, BlockRows) or c.block.shape[1] != factor.block:
+        return factor.rows(c[rows])
+    r, nu = c.block.shape
+    out = np.zeros((rows.size, factor.nv))
+    in_block = rows < c.members * r
+    member, row = np.divmod(rows[in_block], r)
+    at = np.flatnonzero(in_block)
+    for a in np.unique(member).tolist():
+        mine = member == a
+        out[at[mine], a * nu : (a + 1) * nu] = c.block[row[mine]] @ factor.block_inverse_t(a)
+    if not in_block.all():
+        out[~in_block] = factor.rows(c.dense[rows[~in_block] - c.members * r])
+    return out
 
 
 class _ProxsuiteRestricted:
     """proxsuite dense workspace with a fixed row capacity, updated in place.
 
     Unused rows are zero with infinite bounds, so a change of working set is an
-    in-place ``update`` of C and its bounds rather than a new workspace.
+    in-place ``update`` of C and its bounds rather than a new workspace. Slacks of
+    soft rows are extra variables (a new workspace when their number changes).
     """
 
     def __init__(self, eps_abs: float) -> None:
@@ -88,6 +195,7 @@ class _ProxsuiteRestricted:
         self._dims: tuple[int, int, int] = (0, 0, 0)
         self._solved_once = False
         self._h: np.ndarray | None = None  # the Hessian in the workspace (kept alive)
+        self._aug_h: tuple[object, int, np.ndarray] | None = None  # (H, slacks, [H 0; 0 I])
 
     def _create(self, nv: int, ne: int, capacity: int) -> Any:
         import proxsuite
@@ -102,13 +210,22 @@ class _ProxsuiteRestricted:
         qp.settings.verbose = False
         return qp
 
+    def _hessian(self, qp: QpMatrices, ns: int) -> np.ndarray:
+        if ns == 0:
+            return qp.h
+        if self._aug_h is None or self._aug_h[0] is not qp.h or self._aug_h[1] != ns:
+            self._aug_h = (qp.h, ns, scipy.linalg.block_diag(qp.h, np.eye(ns)))
+        return self._aug_h[2]
+
     def solve(
-        self, qp: QpMatrices, rows: np.ndarray, warm: np.ndarray | None
+        self, qp: QpMatrices, rows: np.ndarray, soft: np.ndarray
     ) -> tuple[SolveStatus, np.ndarray | None, int]:
         import proxsuite
 
-        nv, ne = qp.nv, qp.a_eq.shape[0]
-        k = int(rows.size)
+        ns = int(np.count_nonzero(soft))
+        nu, ne = qp.nv, qp.a_eq.shape[0]
+        nv = nu + ns
+        k = int(rows.size) + ns
         capacity = self._dims[2]
         fresh = self._qp is None or self._dims[:2] != (nv, ne) or k > capacity
         if fresh:
@@ -116,17 +233,25 @@ class _ProxsuiteRestricted:
         c = np.zeros((capacity, nv))
         lower = np.full(capacity, -_INF)
         upper = np.full(capacity, _INF)
-        c[:k] = qp.c[rows]
-        upper[:k] = qp.c_upper[rows]
+        c[: rows.size, :nu] = qp.c[rows]
+        upper[: rows.size] = qp.c_upper[rows]
+        slack = nu + np.arange(ns)
+        c[np.flatnonzero(soft), slack] = -1.0  # row - s <= upper
+        c[rows.size + np.arange(ns), slack] = -1.0  # s >= 0
+        upper[rows.size : k] = 0.0
+        h = self._hessian(qp, ns)
+        a_eq = np.hstack([qp.a_eq, np.zeros((ne, ns))]) if ns else qp.a_eq
+        g = np.concatenate([qp.g, np.full(ns, SOFT_PENALTY)]) if ns else qp.g
         if fresh:
             self._qp = self._create(nv, ne, capacity)
             self._dims = (nv, ne, capacity)
             self._solved_once = False
-            self._qp.init(qp.h, qp.g, qp.a_eq, qp.b_eq, c, lower, upper)
+            self._qp.init(h, g, a_eq, qp.b_eq, c, lower, upper)
         else:
-            h = None if self._h is qp.h else qp.h
-            self._qp.update(H=h, g=qp.g, A=qp.a_eq, b=qp.b_eq, C=c, l=lower, u=upper)
-        self._h = qp.h
+            self._qp.update(
+                H=None if self._h is h else h, g=g, A=a_eq, b=qp.b_eq, C=c, l=lower, u=upper
+            )
+        self._h = h
         solver = self._qp
         was_warm = self._solved_once
         if was_warm:
@@ -139,13 +264,13 @@ class _ProxsuiteRestricted:
         iters = int(solver.results.info.iter)
         out = proxsuite.proxqp.QPSolverOutput
         if status == out.PROXQP_SOLVED:
-            return SolveStatus.SOLVED, np.array(solver.results.x), iters
+            return SolveStatus.SOLVED, np.array(solver.results.x)[:nu], iters
         if status in (out.PROXQP_PRIMAL_INFEASIBLE, out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE):
             # Warm-started after an in-place update, ProxQP can declare a feasible QP
             # infeasible; only a cold solve of the same data may say so.
             self._qp = None
             if was_warm:
-                status2, x, iters2 = self.solve(qp, rows, None)
+                status2, x, iters2 = self.solve(qp, rows, soft)
                 return status2, x, iters + iters2
             return SolveStatus.INFEASIBLE, None, iters
         self._qp = None
@@ -153,82 +278,162 @@ class _ProxsuiteRestricted:
 
 
 class _DaqpRestricted:
-    """DAQP (dual active set) in a persistent ``daqp.Model``, updated in place.
+    """DAQP (dual active set) on the least-distance form of the restricted QP.
 
-    The model holds the equality rows and a fixed capacity of inequality rows
-    (unused ones are zero with infinite bounds). Between ADMM iterations only the
-    linear term changes: ``update(f=...)`` keeps the factorisation and the active
-    set, which is the warm start. A change of working set or of the rows is an
-    in-place ``update`` of A and its bounds.
+    The factor of H is computed once per Hessian, the rows of C in v once per row
+    and instance of C (only rows that enter the working set), the equality rows once
+    per instance of A_eq. Between ADMM iterations (same rows) only f changes:
+    ``update(f=...)`` keeps DAQP's active set, which is the warm start. A new working
+    set is a new setup (next to nothing with H = I) started, over the same C, from the
+    active set of the last solution.
+
+    The variables DAQP sees are [s; v]: the slacks of the soft working rows, then v.
     """
 
-    def __init__(self, eps_abs: float, rho_soft: float = 1e-6) -> None:
+    def __init__(self, eps_abs: float) -> None:
         self._eps_abs = eps_abs
-        self._rho_soft = rho_soft
+        self._factor: LdpFactor | None = None
+        self._factor_of: object | None = None  # the H of the factor (kept alive)
+        self._eq_of: object | None = None
+        self._eq_v = np.zeros((0, 0))
+        self._rows_of: object | None = None
+        self._rows_v = np.zeros((0, 0))  # rows of C in v: row i of C is _rows_v[_slot[i]]
+        self._slot = np.zeros(0, dtype=np.intp)  # -1: not transformed yet
+        self._used = 0
         self._model: Any = None
-        self._dims: tuple[int, int, int] = (0, 0, 0)
         self._held: tuple[object, ...] = ()  # arrays of the current setup (kept alive)
         self._rows = np.zeros(0, dtype=np.int64)
+        self._eye: dict[int, np.ndarray] = {}  # H = I of each size set up so far
+        self._active_of: object | None = None  # the C of the active set below
+        self._active_rows = np.zeros(0, dtype=np.intp)  # rows of C active at the last solution
+        self._active_slacks = np.zeros(0, dtype=np.intp)  # soft rows whose s >= 0 was active
 
-    def _pack(self, qp: QpMatrices, rows: np.ndarray, capacity: int) -> tuple[np.ndarray, ...]:
-        ne = qp.a_eq.shape[0]
-        a = np.zeros((ne + capacity, qp.nv))
-        upper = np.full(ne + capacity, _INF)
-        lower = np.full(ne + capacity, -_INF)
-        a[:ne] = qp.a_eq
-        upper[:ne] = qp.b_eq
-        lower[:ne] = qp.b_eq
-        k = rows.size
-        a[ne : ne + k] = qp.c[rows]
-        upper[ne : ne + k] = qp.c_upper[rows]
-        sense = np.zeros(ne + capacity, dtype=np.int32)
-        sense[:ne] = 5
-        return a, upper, lower, sense
+    def _transformed(self, qp: QpMatrices, rows: np.ndarray) -> LdpFactor:
+        if self._factor is None or self._factor_of is not qp.h:
+            self._factor = LdpFactor(qp.h)
+            self._factor_of = qp.h
+            self._eq_of = self._rows_of = None
+        factor = self._factor
+        if self._eq_of is not qp.a_eq:
+            self._eq_v = factor.rows(qp.a_eq)
+            self._eq_of = qp.a_eq
+        if self._rows_of is not qp.c:
+            self._slot = np.full(qp.c.shape[0], -1, dtype=np.intp)
+            self._used = 0
+            self._rows_of = qp.c
+        new = rows[self._slot[rows] < 0]
+        if new.size:
+            end = self._used + new.size
+            if self._rows_v.shape[0] < end or self._rows_v.shape[1] != qp.nv:
+                grown = np.empty((max(64, 2 * end), qp.nv))
+                if self._used:  # same C, so the same number of columns
+                    grown[: self._used] = self._rows_v[: self._used]
+                self._rows_v = grown
+            self._rows_v[self._used : end] = _rows_in_v(factor, qp.c, new)
+            self._slot[new] = np.arange(self._used, end)
+            self._used = end
+        return factor
 
     def solve(
-        self, qp: QpMatrices, rows: np.ndarray, warm: np.ndarray | None
+        self, qp: QpMatrices, rows: np.ndarray, soft: np.ndarray
     ) -> tuple[SolveStatus, np.ndarray | None, int]:
         import daqp
 
-        nv, ne = qp.nv, qp.a_eq.shape[0]
-        capacity = self._dims[2]
+        factor = self._transformed(qp, rows)
+        ns = int(np.count_nonzero(soft))
+        f = np.empty(ns + qp.nv)
+        f[:ns] = SOFT_PENALTY
+        f[ns:] = factor.linear(qp.g)
         held = (qp.h, qp.a_eq, qp.b_eq, qp.c, qp.c_upper, qp.soft)
-        same_data = len(self._held) == len(held) and all(
-            x is y for x, y in zip(self._held, held, strict=True)
+        warm = (
+            self._model is not None
+            and all(x is y for x, y in zip(self._held, held, strict=True))
+            and np.array_equal(rows, self._rows)
         )
-        same_rows = same_data and np.array_equal(rows, self._rows)
-        fresh = self._model is None or self._dims[:2] != (nv, ne) or rows.size > capacity
-        if fresh:
-            capacity = max(32, int(np.ceil(max(rows.size, 1) * 1.5 / 16.0)) * 16)
-            a, upper, lower, sense = self._pack(qp, rows, capacity)
-            model = daqp.Model()
-            # rho_soft: soft rows cost their violation squared / rho_soft (1e6 per m²
-            # here), so a soft row gives way only where the hard problem has no room.
-            model.settings = {"primal_tol": self._eps_abs, "rho_soft": self._rho_soft}
-            model.setup(np.array(qp.h), np.array(qp.g), a, upper, lower, sense)
-            self._model = model
-            self._dims = (nv, ne, capacity)
-        elif same_rows:
-            self._model.update(f=np.array(qp.g))
+        seeded = False
+        if warm:
+            self._model.update(f=f)
         else:
-            a, upper, lower, sense = self._pack(qp, rows, capacity)
-            h = None if self._held and self._held[0] is qp.h else np.array(qp.h)
-            self._model.update(H=h, f=np.array(qp.g), A=a, bupper=upper, blower=lower, sense=sense)
-        self._held = held
-        self._rows = rows.copy()
+            self._model, seeded = self._setup(daqp, qp, rows, soft, f)
+            self._held = held
+            self._rows = rows.copy()
         x, _, flag, info = self._model.solve()
         iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
         if flag in (1, 2):  # 2: soft optimal
-            return SolveStatus.SOLVED, np.array(x, dtype=float), iters
+            self._remember_active(qp, rows, soft, info)
+            return SolveStatus.SOLVED, factor.back(np.asarray(x)[ns:]), iters
         self._model = None  # start the next instance from a fresh setup
-        if not fresh:
-            # An in-place update keeps the previous active set, from which DAQP can
-            # end on a false infeasibility certificate: only a fresh setup may say so.
-            status, x2, iters2 = self.solve(qp, rows, warm)
-            return status, x2, iters + iters2
+        self._active_of = None  # ... and a cold one
+        if warm or seeded:
+            # From a previous active set, DAQP can end on a false infeasibility
+            # certificate: only a cold setup may say so.
+            status, u, iters2 = self.solve(qp, rows, soft)
+            return status, u, iters + iters2
         if flag == -1:
             return SolveStatus.INFEASIBLE, None, iters
         return SolveStatus.MAX_ITER, None, iters
+
+    def _remember_active(
+        self, qp: QpMatrices, rows: np.ndarray, soft: np.ndarray, info: object
+    ) -> None:
+        """Keep the rows (and slack bounds) active at this solution, by row of C."""
+        lam = info.get("lam") if isinstance(info, dict) else None
+        if lam is None:
+            self._active_of = None
+            return
+        lam = np.asarray(lam)
+        ne, k = qp.a_eq.shape[0], rows.size
+        self._active_rows = rows[lam[ne : ne + k] != 0.0]
+        self._active_slacks = rows[np.flatnonzero(soft)][lam[ne + k :] != 0.0]
+        self._active_of = qp.c
+
+    def _setup(
+        self, daqp: Any, qp: QpMatrices, rows: np.ndarray, soft: np.ndarray, f: np.ndarray
+    ) -> tuple[Any, bool]:
+        """A DAQP model of the restricted QP in v, and whether it starts from a seed.
+
+        Rows: A_eq, the working rows, then s >= 0 for each slack. The slack bounds are
+        general rows, not DAQP's simple bounds: with simple bounds present, DAQP 0.11
+        makes little use of a starting active set (measured: 35 iterations instead of
+        1 from the exact final set). Over the same C (another round, a later ADMM
+        iteration), the model starts from the rows active at the last solution; DAQP
+        drops from it whatever no longer binds. (Starting a new C from the rows the hint
+        meets with equality was tried: more iterations than a cold start.)
+        """
+        ns, nv, ne, k = int(np.count_nonzero(soft)), qp.nv, qp.a_eq.shape[0], rows.size
+        n = ns + nv
+        a = np.zeros((ne + k + ns, n))
+        a[:ne, ns:] = self._eq_v
+        if k:
+            a[ne : ne + k, ns:] = self._rows_v[self._slot[rows]]
+        slack = np.arange(ns)
+        a[ne + np.flatnonzero(soft), slack] = -1.0  # row - s <= upper
+        a[ne + k + slack, slack] = -1.0  # -s <= 0
+        upper = np.empty(ne + k + ns)
+        lower = np.full(upper.size, -_INF)
+        upper[:ne] = lower[:ne] = qp.b_eq
+        upper[ne : ne + k] = qp.c_upper[rows]
+        upper[ne + k :] = 0.0
+        sense = np.zeros(upper.size, dtype=np.int32)
+        sense[:ne] = _DAQP_EQUALITY
+        seeded = self._active_of is qp.c
+        if seeded:
+            sense[ne + np.flatnonzero(np.isin(rows, self._active_rows))] = _DAQP_ACTIVE
+            soft_rows = rows[np.flatnonzero(soft)]
+            sense[ne + k + np.flatnonzero(np.isin(soft_rows, self._active_slacks))] = _DAQP_ACTIVE
+        eye = self._eye.get(n)
+        if eye is None:
+            eye = self._eye[n] = np.eye(n)
+        model = daqp.Model()
+        model.settings = {"primal_tol": self._eps_abs}
+        flag, _ = model.setup(eye, f, a, upper, lower, sense)
+        if flag < 0 and seeded:  # the starting set was unusable: start cold
+            sense[ne:] = 0
+            model = daqp.Model()
+            model.settings = {"primal_tol": self._eps_abs}
+            model.setup(eye, f, a, upper, lower, sense)
+            seeded = False
+        return model, seeded
 
 
 class QpWorkspace:
@@ -242,7 +447,7 @@ class QpWorkspace:
             the working set of the next instance with other rows.
         add_margin: When rows are added, those with slack below this come along.
 
-    Soft rows (``QpMatrices.soft``) are penalised by DAQP; proxsuite treats them as hard.
+    Soft rows (``QpMatrices.soft``) get a slack with an exact penalty in both backends.
     """
 
     def __init__(
@@ -269,18 +474,42 @@ class QpWorkspace:
         self._previous: np.ndarray | None = None
         self._working: np.ndarray | None = None
         self._rows_of: object | None = None
-        self._checked: object | None = None
-        self._checked_eq: object | None = None
-        self._aug_of: object | None = None
-        self._aug_h: object | None = None
-        self._aug_soft = np.zeros(0, dtype=np.int64)
-        self._aug_rows: tuple[np.ndarray, ...] = ()
+        self._checked: list[object] = [None] * 4  # H, A_eq, b_eq, c_upper checked last
 
     def reset(self) -> None:
         """Forget the warm start and working set."""
         self._shape = None
         self._previous = None
         self._working = None
+
+    def _check(self, qp: QpMatrices, hint: np.ndarray | None) -> None:
+        """Refuse non-finite vectors and matrices other than C (each once per instance).
+
+        C is checked through the products ``C x`` the workspace computes anyway with a
+        finite x: a NaN or inf entry makes its row's product NaN or inf (IEEE: inf·0 is
+        NaN), see :meth:`_slack`; and in full when a solve fails.
+        """
+        for i, (name, arr) in enumerate(
+            (("H", qp.h), ("A_eq", qp.a_eq), ("b_eq", qp.b_eq), ("c_upper", qp.c_upper))
+        ):
+            if self._checked[i] is not arr:
+                if not _finite(arr):
+                    raise ModelError(f"QP data {name} contains NaN or inf")
+                self._checked[i] = arr  # kept alive, so its id is not reused
+        if not _finite(qp.g):
+            raise ModelError("QP data g contains NaN or inf")
+        if hint is not None and not _finite(hint):
+            raise ModelError("QP hint contains NaN or inf")
+
+    @staticmethod
+    def _slack(qp: QpMatrices, x: np.ndarray) -> np.ndarray:
+        """C x - c_upper for a finite x; raises if C has a non-finite entry."""
+        with np.errstate(invalid="ignore", over="ignore"):
+            slack = qp.c @ x
+        slack -= qp.c_upper
+        if not _finite(slack):
+            raise ModelError("QP data C contains NaN or inf")
+        return slack
 
     def solve(self, qp: QpMatrices, *, hint: np.ndarray | None = None) -> QpSolution:
         """Solve ``qp`` exactly, warm-started from the previous instance of the same shape.
@@ -294,123 +523,75 @@ class QpWorkspace:
             hint: (nv,) a guess of the solution (e.g. the shifted previous plan) used to
                 pick the first working set when the rows are new; otherwise the previous
                 solution is used.
+
+        Raises:
+            ModelError: On non-finite data or a Hessian that is not positive definite.
         """
-        if qp.soft.size and qp.soft.any():
-            aug, aug_hint = self._with_slacks(qp, hint)
-            sol = self._solve(aug, aug_hint)
-            u = None if sol.u is None else sol.u[: qp.nv]
-            hard = ~qp.soft
-            if u is not None and hard.any():
-                violation = float(np.max(qp.c[hard] @ u - qp.c_upper[hard]))
-            else:
-                violation = sol.max_violation
-            return QpSolution(
-                sol.status, u, sol.iterations, sol.rounds, sol.working_rows, sol.solve_ms, violation
-            )
-        return self._solve(qp, hint)
-
-    def _with_slacks(
-        self, qp: QpMatrices, hint: np.ndarray | None
-    ) -> tuple[QpMatrices, np.ndarray | None]:
-        """``qp`` with one slack per soft row (cached while the rows are the same).
-
-        The hint only matters for new rows (see :meth:`_solve`), so it is extended with
-        its slacks only then, not in every ADMM iteration.
-        """
-        new_rows = self._aug_of is not qp.c or self._aug_h is not qp.h
-        if new_rows:
-            soft = np.flatnonzero(qp.soft)
-            ns, nv, ni = soft.size, qp.nv, qp.c.shape[0]
-            h = np.zeros((nv + ns, nv + ns))
-            h[:nv, :nv] = qp.h
-            h[nv:, nv:] = np.eye(ns)
-            c = np.zeros((ni + ns, nv + ns))
-            c[:ni, :nv] = qp.c
-            c[soft, nv + np.arange(ns)] = -1.0  # row - s <= upper
-            c[ni:, nv:] = -np.eye(ns)  # s >= 0
-            self._aug_rows = (
-                h,
-                np.hstack([qp.a_eq, np.zeros((qp.a_eq.shape[0], ns))]),
-                c,
-                np.concatenate([qp.c_upper, np.zeros(ns)]),
-                np.concatenate([qp.row_kind, np.full(ns, -1, dtype=np.int8)]),
-                np.zeros(0, dtype=bool),  # kept, so the backend sees the same rows object
-            )
-            self._aug_of, self._aug_h, self._aug_soft = qp.c, qp.h, soft
-        h, a_eq, c, c_upper, kinds, no_soft = self._aug_rows
-        soft = self._aug_soft
-        g = np.concatenate([qp.g, np.full(soft.size, SOFT_PENALTY)])
-        aug = QpMatrices(h, g, a_eq, qp.b_eq, c, c_upper, kinds, no_soft)
-        aug_hint = None
-        if hint is not None and new_rows:
-            slack = np.maximum(qp.c[soft] @ hint - qp.c_upper[soft], 0.0)
-            aug_hint = np.concatenate([hint, slack])
-        return aug, aug_hint
-
-    def _solve(self, qp: QpMatrices, hint: np.ndarray | None) -> QpSolution:
         start = time.perf_counter()
-        shape = (qp.nv, qp.a_eq.shape[0], qp.c.shape[0])
-        if self._checked is not qp.c or self._checked_eq is not qp.b_eq:
-            # Rows are checked once per instance of the rows (they are shared by ADMM
-            # iterations); g changes every solve and is checked every time.
-            for name, arr in (("H", qp.h), ("A_eq", qp.a_eq), ("b_eq", qp.b_eq), ("C", qp.c)):
-                if not np.all(np.isfinite(arr)):
-                    raise ModelError(f"QP data {name} contains NaN or inf")
-            if not np.all(np.isfinite(qp.c_upper)):
-                raise ModelError("QP data c_upper contains NaN or inf")
-            self._checked, self._checked_eq = qp.c, qp.b_eq
-        if not np.all(np.isfinite(qp.g)):
-            raise ModelError("QP data g contains NaN or inf")
+        self._check(qp, hint)
+        ni = qp.c.shape[0]
+        shape = (qp.nv, qp.a_eq.shape[0], ni)
         if self._shape != shape:
             self._previous = None
             self._shape = shape
+        soft_rows = qp.soft if qp.soft.size and qp.soft.any() else None
         prev = self._previous
         if self._working is not None and self._rows_of is qp.c and prev is not None:
             # Same rows as the previous solve (another ADMM iteration): keep the set, so
             # only the linear term of the solver's workspace changes.
             working = self._working.copy()
-        elif (guess := hint if hint is not None else prev) is not None and qp.c.shape[0]:
-            working = qp.c @ guess - qp.c_upper > -self._keep_slack
+        elif (guess := hint if hint is not None else prev) is not None and ni:
+            working = self._slack(qp, guess) > -self._keep_slack
         else:
-            working = np.zeros(qp.c.shape[0], dtype=bool)
+            working = np.zeros(ni, dtype=bool)
         self._rows_of = qp.c
         iterations = 0
         u: np.ndarray | None = None
+        slack = np.zeros(0)
         status = SolveStatus.MAX_ITER
-        violation = np.inf
         rounds = 0
         for rounds in range(1, self._max_rounds + 1):  # noqa: B007
             rows = np.flatnonzero(working)
-            status, u, its = self._solver.solve(qp, rows, prev)
+            soft = soft_rows[rows] if soft_rows is not None else np.zeros(rows.size, dtype=bool)
+            status, u, its = self._solver.solve(qp, rows, soft)
             iterations += its
             if u is None:
                 break
-            slack = qp.c @ u - qp.c_upper if qp.c.shape[0] else np.zeros(0)
-            outside = (slack > self._tol) & ~working
-            hard = slack[~qp.soft] if qp.soft.size else slack
-            violation = float(hard.max()) if hard.size else 0.0
+            slack = self._slack(qp, u)
+            outside = slack > self._tol
+            outside &= ~working
             if not outside.any():
                 # Rows of the working set are the solver's business (soft ones may be
                 # violated at their penalty); nothing outside it is violated: optimal.
                 status = SolveStatus.SOLVED
                 break
             # Add the violated rows and those about to be, to save rounds.
-            working |= outside | (slack > -self._add_margin)
-            prev = u
+            working |= outside
+            working |= slack > -self._add_margin
             status = SolveStatus.MAX_ITER
         if status is not SolveStatus.SOLVED:
+            if not _finite(np.asarray(qp.c)):  # a failure may come from a NaN working row
+                raise ModelError("QP data C contains NaN or inf")
             u = None
             self._previous = None
             self._working = None
+            violation = float("inf")
         else:
             self._previous = u
             self._working = working
+            hard = slack[~soft_rows] if soft_rows is not None else slack
+            violation = float(hard.max()) if hard.size else 0.0
         return QpSolution(
             status=status,
             u=u,
             iterations=iterations,
             rounds=rounds,
-            working_rows=int(working.sum()),
+            working_rows=int(np.count_nonzero(working)),
             solve_ms=1e3 * (time.perf_counter() - start),
-            max_violation=violation if u is not None else float("inf"),
+            max_violation=violation,
         )
+
+
+def _finite(arr: np.ndarray) -> bool:
+    """Whether every element of ``arr`` is finite."""
+    return bool(np.isfinite(arr).all())
