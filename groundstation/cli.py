@@ -188,9 +188,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from groundstation.log.mcap_log import run_metadata
     from groundstation.missions import resolve_mission
-    from groundstation.runtime.compose import make_bridges
+    from groundstation.runtime.compose import make_bridges, make_pose_source
     from groundstation.runtime.logsink import LogSink
-    from groundstation.runtime.sitl import SitlProcess
+    from groundstation.runtime.sitl import start_simulation
     from groundstation.runtime.station import Station
 
     out = _console()
@@ -206,10 +206,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     sitl = None
     log = None
+    poses = None
     try:
         if args.sitl:
-            out.print(f"starting {len(mission.vehicles)} simulated MAVLink vehicles")
-            sitl = SitlProcess(mission, extra_args=args.sitl_arg or ())
+            out.print(f"starting {len(mission.vehicles)} simulated vehicles")
+            sitl = start_simulation(mission, extra_args=args.sitl_arg or ())
         if args.log is not None:
             log = LogSink(
                 args.log,
@@ -222,15 +223,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     extra={"kind": "flight", "mission_source": mission.source},
                 ),
             )
+        bridges = make_bridges(mission)
+        poses = make_pose_source(mission, bridges)
+        if poses is not None:
+            poses.start()
         station = Station(
             mission,
-            make_bridges(mission),
+            bridges,
             log=log,
             progress=lambda line: out.print(escape(line)),
             stop=stop,
+            poses=poses,
         )
         summary = station.fly()
     finally:
+        if poses is not None:
+            poses.close()
         if log is not None:
             log.close()
         if sitl is not None:

@@ -52,9 +52,10 @@ from groundstation.safety.monitors import KINDS, Action, InterlockConfig
 from sim.scenario import parse_admm_params, parse_flock_params
 
 ACTIONS = ("connect", "prearm", "arm", "takeoff", "flock", "land")
-BRIDGES = ("mavlink",)
+BRIDGES = ("mavlink", "crazyflie")
 AUTOPILOTS = ("ardupilot", "px4")
-POSE_SOURCES = ("mavlink",)
+POSE_SOURCES = ("mavlink", "mocap")
+MOCAP_SYSTEMS = ("sim", "vicon", "optitrack", "qualisys", "vrpn", "mock")
 
 _TOP = (
     "mission",
@@ -66,10 +67,21 @@ _TOP = (
     "geofence",
     "interlocks",
     "signing",
+    "mocap",
     "vehicles",
     "sequence",
 )
-_VEHICLE_KEYS = ("id", "address", "sysid", "start_m", "bridge", "autopilot")
+_VEHICLE_KEYS = ("id", "address", "sysid", "start_m", "bridge", "autopilot", "body")
+_MOCAP_KEYS = (
+    "system",
+    "address",
+    "rate_hz",
+    "dropout_timeout_s",
+    "max_latency_s",
+    "rotation_yaw_deg",
+    "translation_m",
+    "forward_to_vehicles",
+)
 _STEP_KEYS = ("action", "altitude_m", "duration_s")
 _REFERENCE_KEYS = ("position_m", "velocity_mps", "waypoints_m")
 _FENCE_KEYS = ("min_m", "max_m", "polygon_m", "altitude_min_m", "altitude_max_m")
@@ -111,8 +123,10 @@ class VehicleSpec:
         address: Connection string of its bridge, e.g. ``udpout:127.0.0.1:14560``.
         sysid: Its MAVLink system id.
         start_enu_m: (2,) where it stands before takeoff (world xy).
-        bridge: Bridge kind (``"mavlink"``).
+        bridge: Bridge kind (``"mavlink"`` or ``"crazyflie"``; for a Crazyflie the
+            address is its cflib URI, ``radio://...`` or ``udp://host:port``).
         autopilot: ``"ardupilot"`` or ``"px4"``.
+        body: Its rigid-body name in the mocap system (default: its id).
     """
 
     vehicle_id: str
@@ -121,9 +135,50 @@ class VehicleSpec:
     start_enu_m: FloatArray
     bridge: str = "mavlink"
     autopilot: str = "ardupilot"
+    body: str = ""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "start_enu_m", frozen_array(self.start_enu_m, shape=(2,)))
+
+
+@dataclass(frozen=True, slots=True)
+class MocapSettings:
+    """The [mocap] table: where poses come from when ``pose_source = "mocap"``.
+
+    Attributes:
+        system: ``"sim"`` (the simulated stream of :mod:`sim.mocap`) or a type of the
+            ``motioncapture`` library (vicon, optitrack, qualisys, vrpn, mock).
+        address: ``host:port`` of the stream (``sim``) or the mocap host.
+        rate_hz: Nominal frame rate.
+        dropout_timeout_s: A body not seen for this long has dropped out.
+        max_latency_s: Capture-to-receive latency above which a warning is raised.
+        rotation_yaw_deg: World-from-mocap rotation about z.
+        translation_m: (3,) the mocap origin in the world, m.
+        forward_to_vehicles: Send the poses to the vehicles' estimators (Crazyflie
+            extpos, MAVLink VISION_POSITION_ESTIMATE).
+    """
+
+    system: str
+    address: str
+    rate_hz: float = 100.0
+    dropout_timeout_s: float = 0.1
+    max_latency_s: float = 0.03
+    rotation_yaw_deg: float = 0.0
+    translation_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    forward_to_vehicles: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class TrackedObstacle:
+    """A mission obstacle whose position the mocap system measures.
+
+    Attributes:
+        index: Its index in :attr:`Mission.obstacles` (what it is until it is seen).
+        body: Its rigid-body name.
+    """
+
+    index: int
+    body: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,6 +270,8 @@ class Mission:
     sequence: tuple[Step, ...]
     signing_key: bytes | None = field(default=None, repr=False)
     source: str = "<mission>"
+    mocap: MocapSettings | None = None
+    tracked_obstacles: tuple[TrackedObstacle, ...] = ()
 
     @property
     def takeoff_altitude_m(self) -> float:
@@ -280,7 +337,7 @@ def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
     admm = parse_admm_params(p, root.get("admm", {}))
     limits = _limits(p, root.get("limits", {}), flock)
     reference = _reference(p, root.get("reference", {}))
-    obstacles = _obstacles(p, root.get("obstacles", []), flock)
+    obstacles, tracked = _obstacles(p, root.get("obstacles", []), flock)
     interlocks = _interlocks(p, root.get("interlocks", {}))
     vehicles = _vehicle_specs(p, root.get("vehicles"), flock)
     fence = _fence(p, root["geofence"]) if "geofence" in root else None
@@ -288,6 +345,14 @@ def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
     if fence is not None:
         _check_fence(p, fence, vehicles, sequence)
     signing = _signing(p, root["signing"], source) if "signing" in root else None
+    mocap = _mocap(p, root["mocap"]) if "mocap" in root else None
+    if settings.pose_source == "mocap" and mocap is None:
+        raise p.fail("mocap", 'missing: mission.pose_source = "mocap" needs a [mocap] table')
+    if tracked and mocap is None:
+        raise p.fail(f"obstacles[{tracked[0].index}].body", "needs a [mocap] table")
+    bodies = [v.body for v in vehicles] + [t.body for t in tracked]
+    if len(set(bodies)) != len(bodies):
+        raise p.fail("obstacles", f"rigid-body names must be distinct, got {bodies}")
     return Mission(
         settings=settings,
         flock=flock,
@@ -301,6 +366,8 @@ def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
         sequence=sequence,
         signing_key=signing,
         source=source,
+        mocap=mocap,
+        tracked_obstacles=tracked,
     )
 
 
@@ -353,14 +420,19 @@ def _reference(p: TomlParser, raw: object) -> ReferencePlan:
     return ReferencePlan(position, velocity, waypoints)
 
 
-def _obstacles(p: TomlParser, raw: object, flock: FlockParams) -> tuple[Obstacle, ...]:
+def _obstacles(
+    p: TomlParser, raw: object, flock: FlockParams
+) -> tuple[tuple[Obstacle, ...], tuple[TrackedObstacle, ...]]:
     if not isinstance(raw, list):
         raise p.fail("obstacles", f"must be an array of tables ([[obstacles]]), got {kind_of(raw)}")
     out = []
+    tracked = []
     for i, item in enumerate(raw):
         key = f"obstacles[{i}]"
         table = p.table(item, key)
-        p.no_unknown(table, ("position_m", "velocity_mps", "radius_m"), key)
+        p.no_unknown(table, ("position_m", "velocity_mps", "radius_m", "body"), key)
+        if "body" in table:
+            tracked.append(TrackedObstacle(i, p.string(table["body"], f"{key}.body")))
         position = p.vector(p.required(table, "position_m", key), 2, f"{key}.position_m")
         velocity = (
             p.vector(table["velocity_mps"], 2, f"{key}.velocity_mps")
@@ -371,7 +443,7 @@ def _obstacles(p: TomlParser, raw: object, flock: FlockParams) -> tuple[Obstacle
         if radius <= 0.0:
             raise p.fail(f"{key}.radius_m", f"must be > 0, got {radius:g}")
         out.append(Obstacle(position, velocity, radius))
-    return tuple(out)
+    return tuple(out), tuple(tracked)
 
 
 def _interlocks(p: TomlParser, raw: object) -> InterlockConfig:
@@ -431,13 +503,18 @@ def _vehicle_specs(p: TomlParser, raw: object, flock: FlockParams) -> tuple[Vehi
         address = p.string(p.required(table, "address", key), f"{key}.address")
         if not address.strip():
             raise p.fail(f"{key}.address", "must not be empty")
-        sysid = p.integer(p.required(table, "sysid", key), f"{key}.sysid")
+        bridge_kind = table.get("bridge", "mavlink")
+        if bridge_kind == "mavlink":
+            sysid = p.integer(p.required(table, "sysid", key), f"{key}.sysid")
+        else:
+            sysid = p.integer(table.get("sysid", i + 1), f"{key}.sysid")
         if not 1 <= sysid <= 254:
             raise p.fail(f"{key}.sysid", f"must be in 1..254, got {sysid}")
         start = p.vector(p.required(table, "start_m", key), 2, f"{key}.start_m")
         bridge = p.string(table.get("bridge", "mavlink"), f"{key}.bridge")
         if bridge not in BRIDGES:
             raise p.fail(f"{key}.bridge", f"must be one of {', '.join(BRIDGES)}")
+        body = p.string(table.get("body", vid), f"{key}.body")
         autopilot = p.string(table.get("autopilot", "ardupilot"), f"{key}.autopilot")
         if autopilot not in AUTOPILOTS:
             raise p.fail(f"{key}.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
@@ -455,8 +532,43 @@ def _vehicle_specs(p: TomlParser, raw: object, flock: FlockParams) -> tuple[Vehi
                     f"{gap:.3g} m from vehicles[{j}] ({other.vehicle_id}), closer than "
                     f"flock.r_sep_m = {flock.r_sep_m:g} m",
                 )
-        out.append(VehicleSpec(vid, address, sysid, start, bridge, autopilot))
+        if bridge == "crazyflie" and not address.startswith(("radio://", "udp://", "usb://")):
+            raise p.fail(
+                f"{key}.address",
+                f"a Crazyflie needs a radio://, udp:// or usb:// URI, got {address!r}",
+            )
+        out.append(VehicleSpec(vid, address, sysid, start, bridge, autopilot, body))
     return tuple(out)
+
+
+def _mocap(p: TomlParser, raw: object) -> MocapSettings:
+    table = p.table(raw, "mocap")
+    p.no_unknown(table, _MOCAP_KEYS, "mocap")
+    system = p.string(p.required(table, "system", "mocap"), "mocap.system")
+    if system not in MOCAP_SYSTEMS:
+        raise p.fail("mocap.system", f"must be one of {', '.join(MOCAP_SYSTEMS)}")
+    address = p.string(p.required(table, "address", "mocap"), "mocap.address")
+    if system == "sim" and not re.fullmatch(r"[\w.\-]+:\d{1,5}", address):
+        raise p.fail(
+            "mocap.address", f"must be host:port for the simulated stream, got {address!r}"
+        )
+    values: dict[str, Any] = {}
+    for key in ("rate_hz", "dropout_timeout_s", "max_latency_s"):
+        if key in table:
+            v = p.number(table[key], f"mocap.{key}")
+            if v <= 0.0:
+                raise p.fail(f"mocap.{key}", f"must be > 0, got {v:g}")
+            values[key] = v
+    if "rotation_yaw_deg" in table:
+        values["rotation_yaw_deg"] = p.number(table["rotation_yaw_deg"], "mocap.rotation_yaw_deg")
+    if "translation_m" in table:
+        t = p.vector(table["translation_m"], 3, "mocap.translation_m")
+        values["translation_m"] = (float(t[0]), float(t[1]), float(t[2]))
+    if "forward_to_vehicles" in table:
+        values["forward_to_vehicles"] = p.boolean(
+            table["forward_to_vehicles"], "mocap.forward_to_vehicles"
+        )
+    return MocapSettings(system, address, **values)
 
 
 def _fence(p: TomlParser, raw: object) -> Geofence:
@@ -578,8 +690,10 @@ __all__ = [
     "ACTIONS",
     "Mission",
     "MissionSettings",
+    "MocapSettings",
     "ReferencePlan",
     "Step",
+    "TrackedObstacle",
     "VehicleSpec",
     "builtin_missions",
     "load_mission",

@@ -156,3 +156,32 @@ def test_an_unreadable_or_broken_file_names_itself(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as info:
         load_mission(bad)
     assert info.value.key == "<toml>" and str(bad) in str(info.value)
+
+
+def test_the_built_in_missions_are_the_examples() -> None:
+    from groundstation.missions import builtin_missions
+
+    builtin = ROOT / "groundstation" / "builtin_missions"
+    for name in builtin_missions():
+        assert (builtin / f"{name}.toml").read_text() == (
+            ROOT / "examples" / f"{name}.toml"
+        ).read_text(), name
+
+
+def test_crazyflies_under_mocap_need_uris_and_a_mocap_table() -> None:
+    data = tomllib.loads((ROOT / "examples" / "experiment-cf.toml").read_text())
+    m = mission_from_mapping(data, "m.toml")
+    assert m.settings.pose_source == "mocap" and m.mocap is not None
+    assert [t.body for t in m.tracked_obstacles] == ["obstacle"]
+    bad = tomllib.loads((ROOT / "examples" / "experiment-cf.toml").read_text())
+    bad["vehicles"][0]["address"] = "udpout:127.0.0.1:14550"
+    _refused(bad, "vehicles[0].address", "URI")
+    bad = tomllib.loads((ROOT / "examples" / "experiment-cf.toml").read_text())
+    del bad["mocap"]
+    _refused(bad, "mocap", "missing")
+    bad = tomllib.loads((ROOT / "examples" / "experiment-cf.toml").read_text())
+    bad["mocap"]["system"] = "kinect"
+    _refused(bad, "mocap.system", "one of")
+    bad = tomllib.loads((ROOT / "examples" / "experiment-cf.toml").read_text())
+    bad["vehicles"][1]["body"] = "cf1"
+    _refused(bad, "obstacles", "distinct")

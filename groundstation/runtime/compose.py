@@ -1,38 +1,114 @@
-"""Build a mission's bridges: the one place that knows which bridge class a vehicle uses."""
+"""Build a mission's bridges and pose source: the one place that knows which classes a
+mission's vehicles and mocap system use."""
 
 from __future__ import annotations
 
+import math
 import time
-from collections.abc import Callable
-from typing import Literal, cast
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Literal, cast
 
-from bridges.base import VehicleBridge
+from bridges.base import BridgeError, VehicleBridge
 from groundstation.missions import Mission
+
+if TYPE_CHECKING:
+    from bridges.mocap.source import MocapSnapshot, MocapSource
+
+
+def obstacle_body_id(body: str) -> str:
+    """The mocap source's id of a tracked obstacle's rigid body."""
+    return f"obstacle:{body}"
 
 
 def make_bridges(
     mission: Mission, *, clock: Callable[[], float] = time.monotonic
 ) -> dict[str, VehicleBridge]:
     """One unconnected bridge per mission vehicle, keyed by vehicle id."""
-    from bridges.mavlink.bridge import MavlinkBridge  # pymavlink only when flying
-
     out: dict[str, VehicleBridge] = {}
     link_timeout = min(mission.interlocks.link_timeout_s, 1.5)
     for spec in mission.vehicles:
-        if spec.bridge != "mavlink":  # pragma: no cover - the loader refuses others
+        if spec.bridge == "mavlink":
+            from bridges.mavlink.bridge import MavlinkBridge  # pymavlink only when needed
+
+            out[spec.vehicle_id] = MavlinkBridge(
+                spec.vehicle_id,
+                spec.address,
+                target_system=spec.sysid,
+                autopilot=cast(Literal["ardupilot", "px4"], spec.autopilot),
+                setpoint_rate_hz=mission.settings.setpoint_rate_hz,
+                pose_rate_hz=30.0,  # 3 poses a control period; 50 Hz measured slower (GIL)
+                link_timeout_s=link_timeout,
+                signing_key=mission.signing_key,
+                clock=clock,
+            )
+        elif spec.bridge == "crazyflie":
+            from bridges.crazyflie.bridge import CrazyflieBridge  # cflib only when needed
+
+            out[spec.vehicle_id] = CrazyflieBridge(
+                spec.vehicle_id,
+                spec.address,
+                clock=clock,
+                setpoint_rate_hz=mission.settings.setpoint_rate_hz,
+            )
+        else:  # pragma: no cover - the loader refuses others
             raise ValueError(f"{spec.vehicle_id}: no bridge of kind {spec.bridge!r}")
-        out[spec.vehicle_id] = MavlinkBridge(
-            spec.vehicle_id,
-            spec.address,
-            target_system=spec.sysid,
-            autopilot=cast(Literal["ardupilot", "px4"], spec.autopilot),
-            setpoint_rate_hz=mission.settings.setpoint_rate_hz,
-            pose_rate_hz=30.0,  # 3 poses a control period; 50 Hz measured slower (GIL)
-            link_timeout_s=link_timeout,
-            signing_key=mission.signing_key,
-            clock=clock,
-        )
     return out
 
 
-__all__ = ["make_bridges"]
+def make_pose_source(
+    mission: Mission,
+    bridges: Mapping[str, VehicleBridge],
+    *,
+    clock: Callable[[], float] = time.monotonic,
+) -> MocapSource | None:
+    """The mission's mocap source (not started), or None when poses come from the
+    vehicles' own telemetry. With ``forward_to_vehicles`` every published pose is sent
+    to its vehicle's estimator from the mocap thread."""
+    settings = mission.mocap
+    if mission.settings.pose_source != "mocap" or settings is None:
+        return None
+    from bridges.mocap.config import MocapConfig
+    from bridges.mocap.source import MocapSource
+    from bridges.mocap.transform import RigidTransform
+
+    bodies = {v.body: v.vehicle_id for v in mission.vehicles}
+    bodies.update({t.body: obstacle_body_id(t.body) for t in mission.tracked_obstacles})
+    config = MocapConfig(
+        bodies=bodies,
+        transform=RigidTransform.from_yaw(
+            math.radians(settings.rotation_yaw_deg), settings.translation_m
+        ),
+        expected_rate_hz=settings.rate_hz,
+        max_latency_s=settings.max_latency_s,
+        dropout_timeout_s=settings.dropout_timeout_s,
+    )
+    vehicles = {v.vehicle_id: bridges[v.vehicle_id] for v in mission.vehicles}
+    last: dict[str, float] = {}
+
+    def forward(snapshot: MocapSnapshot) -> None:
+        for vid, pose in snapshot.poses.items():
+            bridge = vehicles.get(vid)
+            if bridge is None or last.get(vid) == pose.time_s:
+                continue  # an obstacle's body, or nothing new for this vehicle
+            last[vid] = pose.time_s
+            try:
+                bridge.forward_pose(pose)
+            except (BridgeError, ValueError):  # a lost link: the interlocks see to it
+                continue
+
+    on_publish = forward if settings.forward_to_vehicles else None
+    if settings.system == "sim":
+        host, port = settings.address.rsplit(":", 1)
+        return MocapSource.from_sim_stream(
+            (host, int(port)), config, clock=clock, on_publish=on_publish
+        )
+    return MocapSource.from_motioncapture(
+        settings.system,
+        config,
+        options={"hostname": settings.address},
+        clock=clock,
+        on_publish=on_publish,
+    )
+
+
+__all__ = ["make_bridges", "make_pose_source", "obstacle_body_id"]

@@ -84,43 +84,19 @@ def sitl_layout(mission: Mission) -> SitlLayout:
     return SitlLayout(ports[0], sysids[0], tuple(positions))
 
 
-class SitlProcess:
-    """The simulated vehicles of a mission, in a child process.
+class SimProcess:
+    """Simulated vehicles in a child process that prints ``ready`` and then answers
+    one stdin command per line with ``ok ...`` or ``error ...``.
 
     Use as a context manager; the process is always ended on exit.
 
     Args:
-        mission: The mission whose vehicles to simulate.
-        extra_args: Further ``sim.sitl`` options (e.g. ``["--ready-after", "1.0"]``).
+        argv: The command line.
         start_timeout_s: How long to wait for the ``ready`` line.
     """
 
-    def __init__(
-        self,
-        mission: Mission,
-        *,
-        extra_args: Sequence[str] = (),
-        start_timeout_s: float = 20.0,
-    ) -> None:
-        layout = sitl_layout(mission)
-        self.layout = layout
-        positions = ";".join(f"{n:.3f},{e:.3f}" for n, e in layout.positions_ned_m)
-        argv = [
-            sys.executable,
-            "-m",
-            "sim.sitl",
-            "--vehicles",
-            str(len(mission.vehicles)),
-            "--base-port",
-            str(layout.base_port),
-            "--first-sysid",
-            str(layout.first_sysid),
-            "--positions-ned",
-            positions,
-            *extra_args,
-        ]
-        if mission.signing_key is not None and "--signing-key" not in extra_args:
-            argv += ["--signing-key", mission.signing_key.hex()]
+    def __init__(self, argv: Sequence[str], *, start_timeout_s: float = 20.0) -> None:
+        self.banner: list[str] = []
         self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
         self._lock = threading.Lock()
         try:
@@ -147,6 +123,7 @@ class SitlProcess:
                 )
             if line.strip() == "ready":
                 break
+            self.banner.append(line)
 
     def _read_stdout(self) -> None:
         assert self._proc.stdout is not None
@@ -224,7 +201,7 @@ class SitlProcess:
                 with contextlib.suppress(OSError):  # a pipe of a dead process
                     stream.close()
 
-    def __enter__(self) -> SitlProcess:
+    def __enter__(self) -> SimProcess:
         return self
 
     def __exit__(
@@ -236,4 +213,126 @@ class SitlProcess:
         self.close()
 
 
-__all__ = ["SitlError", "SitlLayout", "SitlProcess", "sitl_layout"]
+class SitlProcess(SimProcess):
+    """The simulated ArduCopters of a mission (``python -m sim.sitl``).
+
+    Args:
+        mission: The mission whose vehicles to simulate (MAVLink vehicles on
+            consecutive ``udpout:127.0.0.1`` ports with consecutive sysids).
+        extra_args: Further ``sim.sitl`` options (e.g. ``["--ready-after", "1.0"]``).
+        start_timeout_s: How long to wait for the ``ready`` line.
+    """
+
+    def __init__(
+        self,
+        mission: Mission,
+        *,
+        extra_args: Sequence[str] = (),
+        start_timeout_s: float = 20.0,
+    ) -> None:
+        layout = sitl_layout(mission)
+        self.layout = layout
+        positions = ";".join(f"{n:.3f},{e:.3f}" for n, e in layout.positions_ned_m)
+        argv = [
+            sys.executable,
+            "-m",
+            "sim.sitl",
+            "--vehicles",
+            str(len(mission.vehicles)),
+            "--base-port",
+            str(layout.base_port),
+            "--first-sysid",
+            str(layout.first_sysid),
+            "--positions-ned",
+            positions,
+            *extra_args,
+        ]
+        if mission.signing_key is not None and "--signing-key" not in extra_args:
+            argv += ["--signing-key", mission.signing_key.hex()]
+        super().__init__(argv, start_timeout_s=start_timeout_s)
+
+
+_CF_URI = re.compile(r"^udp://127\.0\.0\.1:(\d+)$")
+
+
+class ExperimentProcess(SimProcess):
+    """Simulated Crazyflies, their simulated mocap stream and the mission's tracked
+    obstacle (``python -m sim.experiment``): the paper's Vicon rig in one process.
+
+    Args:
+        mission: A mission of Crazyflies on consecutive ``udp://127.0.0.1`` ports with
+            ``[mocap] system = "sim"``.
+        extra_args: Further ``sim.experiment`` options.
+        start_timeout_s: How long to wait for the ``ready`` line.
+
+    Raises:
+        ConfigError: A mission the simulator cannot stand in for.
+    """
+
+    def __init__(
+        self,
+        mission: Mission,
+        *,
+        extra_args: Sequence[str] = (),
+        start_timeout_s: float = 20.0,
+    ) -> None:
+        ports = []
+        for i, v in enumerate(mission.vehicles):
+            m = _CF_URI.match(v.address)
+            if v.bridge != "crazyflie" or m is None:
+                raise ConfigError(
+                    mission.source,
+                    f"vehicles[{i}].address",
+                    f"simulated Crazyflies need udp://127.0.0.1:PORT, got {v.address!r}",
+                )
+            ports.append(int(m.group(1)))
+            if i and ports[i] != ports[0] + i:
+                raise ConfigError(
+                    mission.source, f"vehicles[{i}].address", "need consecutive ports"
+                )
+        mocap = mission.mocap
+        if mocap is None or mocap.system != "sim":
+            raise ConfigError(mission.source, "mocap.system", 'simulation needs system = "sim"')
+        argv = [
+            sys.executable,
+            "-m",
+            "sim.experiment",
+            "--crazyflies",
+            str(len(mission.vehicles)),
+            "--base-port",
+            str(ports[0]),
+            "--positions",
+            ";".join(f"{v.start_enu_m[0]:.3f},{v.start_enu_m[1]:.3f}" for v in mission.vehicles),
+            "--names",
+            ",".join(v.body for v in mission.vehicles),
+            "--mocap-port",
+            mocap.address.rsplit(":", 1)[1],
+            "--mocap-rate",
+            f"{mocap.rate_hz:g}",
+        ]
+        for t in mission.tracked_obstacles[:1]:
+            o = mission.obstacles[t.index]
+            argv += [
+                "--obstacle",
+                f"{t.body}:{o.position_m[0]:g},{o.position_m[1]:g}:"
+                f"{o.velocity_mps[0]:g},{o.velocity_mps[1]:g}",
+            ]
+        super().__init__([*argv, *extra_args], start_timeout_s=start_timeout_s)
+
+
+def start_simulation(mission: Mission, extra_args: Sequence[str] = ()) -> SimProcess:
+    """The simulator that stands in for a mission's vehicles (and mocap)."""
+    if all(v.bridge == "crazyflie" for v in mission.vehicles):
+        return ExperimentProcess(mission, extra_args=extra_args)
+    return SitlProcess(mission, extra_args=extra_args)
+
+
+__all__ = [
+    "ExperimentProcess",
+    "SimProcess",
+    "SitlError",
+    "SitlLayout",
+    "SitlProcess",
+    "sitl_layout",
+    "start_simulation",
+]

@@ -20,6 +20,7 @@ it takes and the pose-to-setpoint latency of every vehicle are measured and logg
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import enum
 import functools
 import math
@@ -28,7 +29,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -47,6 +48,7 @@ from groundstation.control.model import admm_adjustments
 from groundstation.control.types import ControlStats, FloatArray, Obstacle, Reference, StepRecord
 from groundstation.errors import GroundStationError
 from groundstation.missions import ACTIONS, Mission, ReferencePlan
+from groundstation.runtime.compose import obstacle_body_id
 from groundstation.runtime.logsink import LogSink
 from groundstation.runtime.snapshot import StationSnapshot, VehicleSnapshot
 from groundstation.runtime.workers import (
@@ -71,6 +73,14 @@ CLAMP_REPORT_EXCESS = 0.01
 TOPIC_INTERLOCKS = "/station/interlocks"
 TOPIC_CYCLE = "/station/cycle"
 TOPIC_MISSION = "/station/mission"
+
+
+class PoseSource(Protocol):
+    """Poses by vehicle id (a mocap source); ``None`` when it has none."""
+
+    def pose(self, vehicle_id: str) -> Pose | None:
+        """The latest pose (check its age)."""
+        ...
 
 
 class MissionAborted(GroundStationError):
@@ -210,6 +220,8 @@ class Station:
         progress_interval_s: Time between progress lines while flying.
         interactive: Wait for :meth:`proceed` before every mission step, and flock
             until :meth:`proceed` rather than for the step's duration (the dashboard).
+        poses: Where poses come from instead of the vehicles' telemetry (a mocap
+            source, started and closed by the caller); None: the telemetry.
         pin_cpu: While flying, keep this process on one CPU (Linux). Its threads take
             turns on the GIL anyway; on one core each hand-over is a cheap same-core
             wake-up instead of a cross-core one, which measured the DMPC step at
@@ -229,6 +241,7 @@ class Station:
         progress_interval_s: float = 2.0,
         interactive: bool = False,
         pin_cpu: bool = True,
+        poses: PoseSource | None = None,
     ) -> None:
         missing = [v.vehicle_id for v in mission.vehicles if v.vehicle_id not in bridges]
         if missing:
@@ -274,6 +287,7 @@ class Station:
         self._operator: list[Callable[[], None]] = []
         self._flock_start: float | None = None
         self._interactive = interactive
+        self._poses = poses
         self._pin_cpu = pin_cpu
         self._proceed = threading.Event()
         self._phase = "idle"
@@ -638,6 +652,8 @@ class Station:
         views: dict[str, VehicleView] = {}
         for v in self._vehicles:
             tel = v.bridge.telemetry()
+            if self._poses is not None:  # the pose table comes from mocap
+                tel = dataclasses.replace(tel, pose=self._poses.pose(v.vid))
             if tel.pose is not None:
                 v.last_pose = tel.pose
             flying = v.status in (Status.FLOCKING, Status.OVERRIDDEN) and v.took_off
@@ -772,8 +788,18 @@ class Station:
         return self._plan.at(self._plan_t)
 
     def _mission_obstacles(self, now: float) -> tuple[Obstacle, ...]:
+        """Mission obstacles now: measured by mocap where tracked and seen lately,
+        else predicted with constant velocity (17) from the mission's values."""
         dt = self._flock_time(now)
-        return tuple(o.at(dt) for o in self.mission.obstacles)
+        out = [o.at(dt) for o in self.mission.obstacles]
+        if self._poses is not None:
+            for t in self.mission.tracked_obstacles:
+                pose = self._poses.pose(obstacle_body_id(t.body))
+                if pose is not None and now - pose.time_s <= self.mission.interlocks.pose_timeout_s:
+                    out[t.index] = Obstacle(
+                        pose.position_enu_m[:2], pose.velocity_enu_mps[:2], out[t.index].radius_m
+                    )
+        return tuple(out)
 
     def _control(self, now: float, deadline: float, views: Mapping[str, VehicleView]) -> None:
         assert self._dmpc is not None
