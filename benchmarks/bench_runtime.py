@@ -18,8 +18,6 @@ import copy
 import json
 import os
 import platform
-import random
-import socket
 import sys
 import time
 import tomllib
@@ -30,34 +28,15 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from groundstation.missions import mission_from_mapping
 from groundstation.runtime.compose import make_bridges
-from groundstation.runtime.sitl import SitlProcess
+from groundstation.runtime.sitl import SitlProcess, free_udp_ports
 from groundstation.runtime.station import Station
-
-
-def _free_base_port(count: int) -> int:
-    rng = random.Random()
-    for _ in range(100):
-        base = rng.randrange(20000, 60000 - count)
-        socks = []
-        try:
-            for port in range(base, base + count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP ports")
 
 
 def _mission(vehicles: int, minutes: float):  # type: ignore[no-untyped-def]
     entry = resources.files("groundstation").joinpath("builtin_missions", "sitl-10.toml")
     data = tomllib.loads(entry.read_text())
     data["vehicles"] = data["vehicles"][:vehicles]
-    base = _free_base_port(vehicles)
+    base = free_udp_ports(vehicles)
     for i, v in enumerate(data["vehicles"]):
         v["address"] = f"udpout:127.0.0.1:{base + i}"
     x0, y0 = data["reference"]["position_m"]

@@ -66,12 +66,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import math
 import queue
 import random
 import select
-import signal
 import socket
 import struct
 import sys
@@ -81,7 +81,6 @@ import zlib
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
-from types import FrameType
 from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
@@ -1785,45 +1784,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    try:
-        server.start()
-    except OSError as e:
-        print(f"error: cannot bind the UDP ports: {e}", file=sys.stderr)
-        return 1
-    stop = threading.Event()
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
+    from sim.process import serve_process
 
-        def _on_signal(signum: int, frame: FrameType | None) -> None:
-            stop.set()
-
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            previous[signum] = signal.signal(signum, _on_signal)
-
-    def serve() -> None:
-        for line in sys.stdin:
-            if not line.strip():
-                continue
-            answer, quit_now = execute_command(server, line)
-            print(answer, flush=True)
-            if quit_now:
-                stop.set()
-                return
-
-    try:
-        for name, uri in zip(server.names, server.uris, strict=True):
-            print(f"crazyflie {name} {uri}")
-        print("ready", flush=True)
-        threading.Thread(target=serve, name="sim-crazyflie-stdin", daemon=True).start()
-        while not stop.wait(0.2):
-            if not server.running:
-                print(f"error: simulation loop died: {server.error!r}", file=sys.stderr)
-                return 1
-        return 0
-    finally:
-        server.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    return serve_process(
+        server,
+        functools.partial(execute_command, server),
+        lambda: [f"crazyflie {n} {u}" for n, u in zip(server.names, server.uris, strict=True)],
+        name="sim-crazyflie-stdin",
+    )
 
 
 __all__ = [

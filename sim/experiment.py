@@ -47,16 +47,14 @@ process then runs until ``quit``, SIGTERM or SIGINT.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from types import FrameType
-from typing import Any, TextIO
 
 from groundstation.errors import ConfigError
 from sim.crazyflie import (
@@ -75,6 +73,7 @@ from sim.mocap import (
     crazyflie_source,
     yaw_sample,
 )
+from sim.process import serve_process
 
 ARGUMENTS_SOURCE = "<arguments>"
 DEFAULT_OBSTACLE_HEIGHT_M = 0.5
@@ -531,24 +530,6 @@ def execute_command(rig: ExperimentRig, line: str) -> tuple[str, bool]:
     return "ok " + " ".join(words), False
 
 
-def serve_commands(
-    rig: ExperimentRig, stdin: TextIO, stdout: TextIO, stop: threading.Event
-) -> None:
-    """Answer commands from ``stdin`` until ``quit`` (sets ``stop``) or end of input.
-
-    End of input does not set ``stop``.
-    """
-    for line in stdin:
-        if not line.strip():
-            continue
-        answer, quit_now = execute_command(rig, line)
-        stdout.write(answer + "\n")
-        stdout.flush()
-        if quit_now:
-            stop.set()
-            return
-
-
 # ====================================================================== command line
 
 
@@ -645,41 +626,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    try:
-        rig.start()
-    except OSError as e:
-        print(f"error: cannot bind the UDP ports: {e}", file=sys.stderr)
-        return 1
-    stop = threading.Event()
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-
-        def _on_signal(signum: int, frame: FrameType | None) -> None:
-            stop.set()
-
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            previous[signum] = signal.signal(signum, _on_signal)
-    try:
-        for name, uri in zip(rig.crazyflies.names, rig.crazyflies.uris, strict=True):
-            print(f"crazyflie {name} {uri}")
-        print(f"mocap {rig.mocap_uri}")
-        print("ready", flush=True)
-        reader = threading.Thread(
-            target=serve_commands,
-            args=(rig, sys.stdin, sys.stdout, stop),
-            name="experiment-stdin",
-            daemon=True,  # blocked in a read at exit; nothing to clean up in it
-        )
-        reader.start()
-        while not stop.wait(0.2):
-            if not rig.running:
-                print(f"error: simulation loop died: {rig.error!r}", file=sys.stderr)
-                return 1
-        return 0
-    finally:
-        rig.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    return serve_process(
+        rig,
+        functools.partial(execute_command, rig),
+        lambda: [
+            *(
+                f"crazyflie {name} {uri}"
+                for name, uri in zip(rig.crazyflies.names, rig.crazyflies.uris, strict=True)
+            ),
+            f"mocap {rig.mocap_uri}",
+        ],
+        name="experiment-stdin",
+    )
 
 
 __all__ = [
@@ -696,7 +654,6 @@ __all__ = [
     "parse_names",
     "parse_obstacle",
     "parse_positions",
-    "serve_commands",
     "state_json",
 ]
 

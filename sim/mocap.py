@@ -35,11 +35,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import math
 import queue
 import select
-import signal
 import socket
 import struct
 import sys
@@ -49,7 +49,6 @@ from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from types import FrameType
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
@@ -903,45 +902,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    try:
-        server.start()
-    except OSError as e:
-        print(f"error: cannot bind {args.host}:{args.port}: {e}", file=sys.stderr)
-        return 1
-    stop = threading.Event()
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
+    from sim.process import serve_process
 
-        def _on_signal(signum: int, frame: FrameType | None) -> None:
-            stop.set()
-
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            previous[signum] = signal.signal(signum, _on_signal)
-
-    def serve() -> None:
-        for line in sys.stdin:
-            if not line.strip():
-                continue
-            answer, quit_now = execute_command(server, line)
-            print(answer, flush=True)
-            if quit_now:
-                stop.set()
-                return
-
-    try:
+    def banner() -> list[str]:
         host, port = server.address
-        print(f"mocap udp://{host}:{port}")
-        print("ready", flush=True)
-        threading.Thread(target=serve, name="sim-mocap-stdin", daemon=True).start()
-        while not stop.wait(0.2):
-            if not server.running:
-                print(f"error: mocap loop died: {server.error!r}", file=sys.stderr)
-                return 1
-        return 0
-    finally:
-        server.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        return [f"mocap udp://{host}:{port}"]
+
+    return serve_process(
+        server,
+        functools.partial(execute_command, server),
+        banner,
+        name="sim-mocap-stdin",
+        bind_error=f"cannot bind {args.host}:{args.port}",
+    )
 
 
 __all__ = [

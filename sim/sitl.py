@@ -24,17 +24,15 @@ it): the process then runs until ``quit`` arrives, SIGTERM or SIGINT.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
-import signal
 import sys
-import threading
 from collections.abc import Callable, Sequence
-from types import FrameType
-from typing import Any, TextIO
 
 from groundstation.errors import ConfigError
 from sim.mavlink_vehicle import ARGUMENTS_SOURCE, SimFleet, SimVehicleError, VehicleConfig
+from sim.process import serve_process
 
 GRID_SPACING_M = 2.0
 
@@ -255,22 +253,6 @@ def execute_command(fleet: SimFleet, line: str) -> tuple[str, bool]:
     return f"ok {echo}", False
 
 
-def serve_commands(fleet: SimFleet, stdin: TextIO, stdout: TextIO, stop: threading.Event) -> None:
-    """Answer commands from ``stdin`` until ``quit`` (sets ``stop``) or end of input.
-
-    End of input does not set ``stop``.
-    """
-    for line in stdin:
-        if not line.strip():
-            continue
-        answer, quit_now = execute_command(fleet, line)
-        stdout.write(answer + "\n")
-        stdout.flush()
-        if quit_now:
-            stop.set()
-            return
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the simulated vehicles until ``quit``, SIGTERM or SIGINT.
 
@@ -287,40 +269,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    try:
-        fleet.start()
-    except OSError as e:
-        print(f"error: cannot bind the vehicles' UDP ports: {e}", file=sys.stderr)
-        return 1
-    stop = threading.Event()
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-
-        def _on_signal(signum: int, frame: FrameType | None) -> None:
-            stop.set()
-
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            previous[signum] = signal.signal(signum, _on_signal)
-    try:
-        for sysid, (host, port) in fleet.addresses:
-            print(f"vehicle {sysid} udp:{host}:{port}")
-        print("ready", flush=True)
-        reader = threading.Thread(
-            target=serve_commands,
-            args=(fleet, sys.stdin, sys.stdout, stop),
-            name="sitl-stdin",
-            daemon=True,  # blocked in a read at exit; nothing to clean up in it
-        )
-        reader.start()
-        while not stop.wait(0.2):
-            if not fleet.running:
-                print(f"error: simulation loop died: {fleet.error!r}", file=sys.stderr)
-                return 1
-        return 0
-    finally:
-        fleet.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    return serve_process(
+        fleet,
+        functools.partial(execute_command, fleet),
+        lambda: [f"vehicle {sysid} udp:{host}:{port}" for sysid, (host, port) in fleet.addresses],
+        name="sitl-stdin",
+        bind_error="cannot bind the vehicles' UDP ports",
+    )
 
 
 if __name__ == "__main__":

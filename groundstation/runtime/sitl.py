@@ -12,7 +12,9 @@ from __future__ import annotations
 import contextlib
 import json
 import queue
+import random
 import re
+import socket
 import subprocess
 import sys
 import threading
@@ -46,6 +48,27 @@ class SitlLayout:
     base_port: int
     first_sysid: int
     positions_ned_m: tuple[tuple[float, float], ...]
+
+
+def free_udp_ports(count: int, attempts: int = 50) -> int:
+    """A base port such that base..base+count-1 are free UDP ports on 127.0.0.1 now
+    (for simulated vehicles started by tests and benchmarks)."""
+    rng = random.Random()
+    for _ in range(attempts):
+        base = rng.randrange(20000, 60000 - count)
+        socks: list[socket.socket] = []
+        try:
+            for port in range(base, base + count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise SitlError(f"no {count} consecutive free UDP ports found")
 
 
 def sitl_layout(mission: Mission) -> SitlLayout:
@@ -333,6 +356,7 @@ __all__ = [
     "SitlError",
     "SitlLayout",
     "SitlProcess",
+    "free_udp_ports",
     "sitl_layout",
     "start_simulation",
 ]

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import copy
-import random
-import socket
 import tomllib
 from collections.abc import Iterator
 from contextlib import closing, contextmanager
@@ -17,30 +15,15 @@ from groundstation.log.mcap_log import run_metadata
 from groundstation.missions import Mission, mission_from_mapping
 from groundstation.runtime.compose import make_bridges
 from groundstation.runtime.logsink import LogSink
-from groundstation.runtime.sitl import SitlProcess
+from groundstation.runtime.sitl import SitlProcess, free_udp_ports
 from groundstation.runtime.station import FlightSummary, Station
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def free_ports(count: int, attempts: int = 50) -> int:
+def free_ports(count: int) -> int:
     """A base port such that base..base+count-1 are free UDP ports on 127.0.0.1."""
-    rng = random.Random()
-    for _ in range(attempts):
-        base = rng.randrange(20000, 60000 - count)
-        socks = []
-        try:
-            for port in range(base, base + count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP ports")
+    return free_udp_ports(count)
 
 
 def mission_data(name: str = "sitl-4.toml", *, flock_s: float = 10.0) -> dict[str, Any]:
