@@ -190,7 +190,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from groundstation.missions import resolve_mission
     from groundstation.runtime.compose import make_bridges, make_pose_source
     from groundstation.runtime.logsink import LogSink
-    from groundstation.runtime.sitl import ExperimentProcess, start_simulation
+    from groundstation.runtime.sitl import start_obstacle_with_flock, start_simulation
     from groundstation.runtime.station import Station
 
     out = _console()
@@ -235,14 +235,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             stop=stop,
             poses=poses,
         )
-        if isinstance(sitl, ExperimentProcess) and mission.tracked_obstacles:
-            rig = sitl
-
-            def obstacle_go() -> None:  # the simulated obstacle starts with the flock
-                if station.phases["flock"].wait(timeout=3600.0):
-                    rig.command("obstacle-go")
-
-            threading.Thread(target=obstacle_go, name="obstacle-go", daemon=True).start()
+        start_obstacle_with_flock(sitl, mission, station.phases["flock"])
         summary = station.fly()
     finally:
         if poses is not None:

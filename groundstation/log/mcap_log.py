@@ -1264,8 +1264,7 @@ def iter_channel_messages(
             ):
                 if channel.message_encoding != "json":
                     raise LogFormatError(
-                        f"{path}: channel {channel.topic} is {channel.message_encoding!r}, "
-                        "not json"
+                        f"{path}: channel {channel.topic} is {channel.message_encoding!r}, not json"
                     )
                 payload = json.loads(message.data)
                 yield ChannelMessage(channel.topic, int(message.log_time), payload)

@@ -343,6 +343,22 @@ class ExperimentProcess(SimProcess):
         super().__init__([*argv, *extra_args], start_timeout_s=start_timeout_s)
 
 
+def start_obstacle_with_flock(
+    sim: SimProcess | None, mission: Mission, flock_started: threading.Event
+) -> None:
+    """In a simulated Crazyflie rig, set the tracked obstacle moving when flocking
+    starts (x_o(0) at the flock's t = 0, as in the paper's experiment)."""
+    if not isinstance(sim, ExperimentProcess) or not mission.tracked_obstacles:
+        return
+    rig = sim
+
+    def go() -> None:
+        if flock_started.wait(timeout=3600.0):
+            rig.command("obstacle-go")
+
+    threading.Thread(target=go, name="obstacle-go", daemon=True).start()
+
+
 def start_simulation(mission: Mission, extra_args: Sequence[str] = ()) -> SimProcess:
     """The simulator that stands in for a mission's vehicles (and mocap)."""
     if all(v.bridge == "crazyflie" for v in mission.vehicles):
@@ -358,5 +374,6 @@ __all__ = [
     "SitlProcess",
     "free_udp_ports",
     "sitl_layout",
+    "start_obstacle_with_flock",
     "start_simulation",
 ]

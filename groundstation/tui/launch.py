@@ -94,9 +94,9 @@ def run_live(
     """
     from groundstation.log.mcap_log import run_metadata
     from groundstation.missions import resolve_mission
-    from groundstation.runtime.compose import make_bridges
+    from groundstation.runtime.compose import make_bridges, make_pose_source
     from groundstation.runtime.logsink import LogSink
-    from groundstation.runtime.sitl import SitlProcess
+    from groundstation.runtime.sitl import start_obstacle_with_flock, start_simulation
     from groundstation.runtime.station import Station
     from groundstation.tui.app import DashboardApp, FlightEnded
     from groundstation.tui.live import LiveSource
@@ -110,8 +110,9 @@ def run_live(
         )
     mission = resolve_mission(mission_name)
     stop = threading.Event()
-    sim = SitlProcess(mission, extra_args=list(sitl_args)) if sitl else None
+    sim = start_simulation(mission, extra_args=list(sitl_args)) if sitl else None
     log = None
+    poses = None
     try:
         if log_path is not None:
             log = LogSink(
@@ -125,7 +126,12 @@ def run_live(
                     extra={"kind": "flight", "mission_source": mission.source},
                 ),
             )
-        station = Station(mission, make_bridges(mission), log=log, stop=stop, interactive=True)
+        bridges = make_bridges(mission)
+        poses = make_pose_source(mission, bridges)
+        if poses is not None:
+            poses.start()
+        station = Station(mission, bridges, log=log, stop=stop, interactive=True, poses=poses)
+        start_obstacle_with_flock(sim, mission, station.phases["flock"])
         source = LiveSource(
             station,
             sequence=tuple(step.action for step in mission.sequence),
@@ -153,6 +159,8 @@ def run_live(
             stop.set()  # the station lands whatever is airborne and returns
             flight.join()
     finally:
+        if poses is not None:
+            poses.close()
         if log is not None:
             log.close()
         if sim is not None:
