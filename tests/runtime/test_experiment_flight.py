@@ -59,12 +59,20 @@ def fly_experiment(
                     admm=mission.admm,
                 ),
             )
-        station = Station(mission, bridges, log=log, poses=poses)
+        lines: list[str] = []
+        station = Station(mission, bridges, log=log, poses=poses, progress=lines.append)
         out: list[FlightSummary] = []
         flight = threading.Thread(target=lambda: out.append(station.fly()), daemon=True)
         try:
             flight.start()
-            assert station.phases["flock"].wait(60.0), "never started flocking"
+            for _ in range(600):  # bounded: 60 s
+                if station.phases["flock"].wait(0.1) or not flight.is_alive():
+                    break
+            flight.join(0.0)
+            assert station.phases["flock"].is_set(), (
+                f"never started flocking: {out[0].reason if out else 'still running'}; "
+                + " | ".join(lines[-12:])
+            )
             rig.command("obstacle-go")  # x_o(0) when the flock starts, as in Sec. VII
             if inject is not None:
                 threading.Event().wait(3.0)  # into the flight
