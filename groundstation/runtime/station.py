@@ -524,11 +524,27 @@ class Station:
         )
         if failures:
             raise MissionAborted("not ready: " + ", ".join(f"{v.vid} ({e})" for v, e in failures))
+        self._wait_for_poses(timeout)
         now = self._clock()
         problems = self.supervisor.prearm(now, self._views(now))
         if problems:
             raise MissionAborted("pre-arm checks failed: " + "; ".join(problems))
         self._progress("pre-arm checks passed")
+
+    def _wait_for_poses(self, timeout_s: float) -> None:
+        """With a separate pose source (mocap), wait until it has a fresh pose of every
+        vehicle (it publishes a body only after a few consistent frames), bounded by
+        ``timeout_s``; the pre-arm check then reports whoever still has none."""
+        if self._poses is None:
+            return
+        fresh = self.mission.interlocks.pose_timeout_s
+        deadline = self._clock() + timeout_s
+        while self._clock() < deadline and not self.stop_requested.is_set():
+            now = self._clock()
+            poses = [self._poses.pose(v.vid) for v in self._vehicles]
+            if all(p is not None and now - p.time_s <= fresh for p in poses):
+                return
+            self.stop_requested.wait(0.05)  # mocap frames come at ~100 Hz
 
     def _arm(self) -> None:
         timeout = self.mission.settings.command_timeout_s
