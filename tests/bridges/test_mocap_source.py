@@ -239,6 +239,10 @@ def test_sim_stream_latency_and_rate_warnings(
     server, source, warnings = stream.server, stream.source, stream.warnings
     server.set_latency(0.05)
     assert source.wait_for(lambda s: ("latency", "stream") in s.active_warnings, 2.0)
+    # The window median reaches the new latency once the window holds only delayed frames.
+    assert source.wait_for(
+        lambda s: s.latency_median_s is not None and s.latency_median_s >= 0.045, 3.0
+    )
     latency = source.snapshot().latency_median_s
     assert latency is not None and 0.045 <= latency <= 0.07
     server.set_latency(0.0)
