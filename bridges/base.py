@@ -159,6 +159,26 @@ class Telemetry:
     max_setpoint_gap_s: float
     time_s: float
 
+    @classmethod
+    def unconnected(cls, vehicle_id: str, mode_name: str, time_s: float) -> Telemetry:
+        """What a bridge reports before it has a link: on the ground, no pose, no link."""
+        return cls(
+            vehicle_id=vehicle_id,
+            pose=None,
+            mode=FlightMode.OTHER,
+            mode_name=mode_name,
+            armed=False,
+            landed=True,
+            ready=False,
+            battery_fraction=None,
+            battery_voltage_v=None,
+            last_heartbeat_s=None,
+            link_ok=False,
+            setpoints_sent=0,
+            max_setpoint_gap_s=0.0,
+            time_s=time_s,
+        )
+
 
 class BridgeError(GroundStationError):
     """A bridge could not do what it was asked."""

@@ -224,22 +224,7 @@ class CrazyflieBridge:
         self._lock = threading.Lock()  # guards _link and _closed (not the link's state)
         self._link: CrazyflieLink | None = None
         self._closed = False
-        self._idle = Telemetry(
-            vehicle_id=vehicle_id,
-            pose=None,
-            mode=FlightMode.OTHER,
-            mode_name="IDLE",
-            armed=False,
-            landed=True,
-            ready=False,
-            battery_fraction=None,
-            battery_voltage_v=None,
-            last_heartbeat_s=None,
-            link_ok=False,
-            setpoints_sent=0,
-            max_setpoint_gap_s=0.0,
-            time_s=clock(),
-        )
+        self._idle = Telemetry.unconnected(vehicle_id, "IDLE", clock())
         self._idle_stats = CrazyflieStats(phase="closed")
 
     # ---- link lifetime ------------------------------------------------------------

@@ -184,22 +184,7 @@ class MavlinkBridge:
         self._link: MavlinkLink | None = None
         self._closed = False
         self._streams_requested = False
-        self._idle = Telemetry(
-            vehicle_id=vehicle_id,
-            pose=None,
-            mode=FlightMode.OTHER,
-            mode_name="UNKNOWN",
-            armed=False,
-            landed=True,
-            ready=False,
-            battery_fraction=None,
-            battery_voltage_v=None,
-            last_heartbeat_s=None,
-            link_ok=False,
-            setpoints_sent=0,
-            max_setpoint_gap_s=0.0,
-            time_s=clock(),
-        )
+        self._idle = Telemetry.unconnected(vehicle_id, "UNKNOWN", clock())
 
     # ---- link lifetime ------------------------------------------------------------
 

@@ -43,7 +43,12 @@ from bridges.base import (
     VehicleBridge,
 )
 from groundstation.control.graph import edges as graph_edges
-from groundstation.control.metrics import q_weights, tracking_error
+from groundstation.control.metrics import (
+    min_obstacle_distance,
+    min_pairwise_distance,
+    q_weights,
+    tracking_error,
+)
 from groundstation.control.model import admm_adjustments
 from groundstation.control.types import ControlStats, FloatArray, Obstacle, Reference, StepRecord
 from groundstation.errors import GroundStationError
@@ -204,6 +209,7 @@ class _Vehicle:
     hold_enu_m: FloatArray | None = None  # where a braking vehicle holds (xy)
     operator_hold: bool = False  # held by the operator (not an interlock)
     last_setpoint: Setpoint | None = None
+    setpoint_refused: bool = False  # the bridge refused the last setpoint
 
 
 class Station:
@@ -282,8 +288,6 @@ class Station:
         self._min_obs = math.inf
         self._flock_s = 0.0
         self._last_progress = -math.inf
-        self._command_errors: list[tuple[str, str]] = []
-        self._errors_lock = threading.Lock()
         self._operator: list[Callable[[], None]] = []
         self._flock_start: float | None = None
         self._interactive = interactive
@@ -689,13 +693,19 @@ class Station:
         views = self._views(now)
         self._apply(self.supervisor.evaluate(now, views))
         self._update_landed(views)
-        self._measure(views)
+        if control:
+            self._advance_reference(now)
+        # What the cycle's parts share, taken once: the reference and the obstacles
+        # (mocap lookups for tracked ones).
+        reference = self._reference(now)
+        obstacles = self._mission_obstacles(now)
+        self._measure(views, obstacles)
         if control and self._dmpc is not None:
-            self._control(now, deadline, views)
+            self._control(now, deadline, views, reference, obstacles)
         else:
             self._hold_overridden(views)
-        self._log_cycle(now, views, control)
-        self._publish_snapshot(now, views)
+        self._log_cycle(now, views, control, reference, obstacles)
+        self._publish_snapshot(now, views, reference, obstacles)
         if now - self._last_progress >= self._progress_s:
             self._last_progress = now
             self._progress(self._progress_line(now, views))
@@ -751,9 +761,12 @@ class Station:
         try:
             action()
         except BridgeError as e:
-            with self._errors_lock:
-                self._command_errors.append((v.vid, f"{name}: {e}"))
-            self._progress(f"{v.vid}: {name} failed: {e}")
+            self._failed(v, f"{name} failed: {e}")
+
+    def _failed(self, v: _Vehicle, what: str) -> None:
+        """Tell the operator and the log that a command to ``v`` failed (any thread)."""
+        self._progress(f"{v.vid}: {what}")
+        self._mission_event(f"{v.vid}: {what}")
 
     def _land(self, v: _Vehicle) -> None:
         """Send LAND on the vehicle's command thread (again later if it fails)."""
@@ -767,9 +780,7 @@ class Station:
             v.bridge.land(self.mission.settings.command_timeout_s)
             v.land_sent = True
         except BridgeError as e:
-            with self._errors_lock:
-                self._command_errors.append((v.vid, f"land: {e}"))
-            self._progress(f"{v.vid}: land failed: {e} (will retry when its link is back)")
+            self._failed(v, f"land failed: {e} (will retry when its link is back)")
         finally:
             v.land_busy = False
 
@@ -817,18 +828,27 @@ class Station:
                     )
         return tuple(out)
 
-    def _control(self, now: float, deadline: float, views: Mapping[str, VehicleView]) -> None:
-        assert self._dmpc is not None
-        flock = self.mission.flock
+    def _advance_reference(self, now: float) -> None:
         if self._plan_clock is not None and not self._paused:
             self._plan_t += now - self._plan_clock  # the reference waits during a pause
         self._plan_clock = now
+
+    def _control(
+        self,
+        now: float,
+        deadline: float,
+        views: Mapping[str, VehicleView],
+        reference: Reference,
+        mission_obstacles: Sequence[Obstacle],
+    ) -> None:
+        assert self._dmpc is not None
+        flock = self.mission.flock
         if self._paused:
             self._hold_overridden(views)
             return
         pose_timeout = self.mission.interlocks.pose_timeout_s
         states: dict[int, FloatArray] = {}
-        obstacles = list(self._mission_obstacles(now))
+        obstacles = list(mission_obstacles)
         poses: dict[int, Pose] = {}
         for v in self._vehicles:
             pose = views[v.vid].telemetry.pose
@@ -869,7 +889,7 @@ class Station:
 
         result = self._dmpc.step(
             states,
-            self._reference(now),
+            reference,
             obstacles,
             deadline - 0.1 * flock.sample_time_s,
             on_result=send,
@@ -930,38 +950,45 @@ class Station:
         try:
             v.bridge.send_setpoint(checked.setpoint)
             v.last_setpoint = checked.setpoint
+            v.setpoint_refused = False
         except (BridgeError, ValueError) as e:
-            with self._errors_lock:
-                self._command_errors.append((v.vid, f"setpoint: {e}"))
+            if not v.setpoint_refused:  # once per run of refusals, not every cycle
+                self._failed(v, f"setpoint refused by the bridge: {e}")
+            v.setpoint_refused = True
             return
         if pose is not None:
             self._latency.append(1e3 * (self._clock() - pose.time_s))
 
     # ------------------------------------------------------------------ measuring
 
-    def _measure(self, views: Mapping[str, VehicleView]) -> None:
+    def _measure(self, views: Mapping[str, VehicleView], obstacles: Sequence[Obstacle]) -> None:
         if self._flock_start is None:
             return
-        pts = []
-        for v in self._vehicles:
-            pose = views[v.vid].telemetry.pose
-            if pose is not None and v.took_off and v.status in (Status.FLOCKING, Status.OVERRIDDEN):
-                pts.append(pose.position_enu_m[:2])
+        pts = [
+            pose.position_enu_m[:2]
+            for v in self._vehicles
+            if (pose := views[v.vid].telemetry.pose) is not None
+            and v.took_off
+            and v.status in (Status.FLOCKING, Status.OVERRIDDEN)
+        ]
+        if not pts:
+            return
+        p = np.array(pts)
         if len(pts) >= 2:
-            p = np.array(pts)
-            d = np.linalg.norm(p[:, None] - p[None, :], axis=-1)
-            d[np.diag_indices(len(pts))] = np.inf
-            m = float(d.min())
+            m = min_pairwise_distance(p)
             self._min_sep = min(self._min_sep, m)
             if m < self.separation_floor_m:
                 self._violations += 1
-        if self.mission.obstacles and pts:
-            now = self._clock()
-            for o in self._mission_obstacles(now):
-                dist = np.linalg.norm(np.array(pts) - o.position_m, axis=1)
-                self._min_obs = min(self._min_obs, float(dist.min()))
+        self._min_obs = min(self._min_obs, min_obstacle_distance(p, obstacles))
 
-    def _log_cycle(self, now: float, views: Mapping[str, VehicleView], control: bool) -> None:
+    def _log_cycle(
+        self,
+        now: float,
+        views: Mapping[str, VehicleView],
+        control: bool,
+        reference: Reference,
+        obstacles: tuple[Obstacle, ...],
+    ) -> None:
         self._cycle_k += 1
         if self._log is None:
             return
@@ -1012,8 +1039,8 @@ class Station:
             position_m=pos,
             velocity_mps=vel,
             input_mps2=inputs,
-            reference=self._reference(now),
-            obstacles=self._mission_obstacles(now),
+            reference=reference,
+            obstacles=obstacles,
             edges=e,
             stats=stats,
             fallback_mask=mask,
@@ -1031,7 +1058,13 @@ class Station:
             t,
         )
 
-    def _publish_snapshot(self, now: float, views: Mapping[str, VehicleView] | None) -> None:
+    def _publish_snapshot(
+        self,
+        now: float,
+        views: Mapping[str, VehicleView] | None,
+        reference: Reference | None = None,
+        obstacles: tuple[Obstacle, ...] | None = None,
+    ) -> None:
         vehicles = []
         positions: list[FloatArray] = []
         flocking_states: list[FloatArray] = []
@@ -1062,13 +1095,8 @@ class Station:
                     flocking_states.append(
                         np.concatenate([pose.position_enu_m[:2], pose.velocity_enu_mps[:2]])
                     )
-        ref = self._reference(now)
-        sep = math.inf
-        if len(positions) >= 2:
-            p = np.array(positions)
-            d = np.linalg.norm(p[:, None] - p[None, :], axis=-1)
-            d[np.diag_indices(len(positions))] = np.inf
-            sep = float(d.min())
+        ref = self._reference(now) if reference is None else reference
+        sep = min_pairwise_distance(np.array(positions)) if len(positions) >= 2 else math.inf
         err = math.nan
         if flocking_states:
             err = tracking_error(
@@ -1089,7 +1117,7 @@ class Station:
             vehicles=tuple(vehicles),
             reference_position_m=ref.position_m,
             reference_velocity_mps=ref.velocity_mps,
-            obstacles=self._mission_obstacles(now),
+            obstacles=self._mission_obstacles(now) if obstacles is None else obstacles,
             edges=edges,
             fence_polygon_m=None if fence is None else fence.polygon_enu_m,
             r_sep_m=self.mission.flock.r_sep_m,
