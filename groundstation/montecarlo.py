@@ -52,6 +52,7 @@ class RunSummary:
     mean_deviation_energy: float
     mean_edges: float
     mean_iterations: float
+    mean_vehicle_iterations: float
     total_fallbacks: int
     median_compute_ms: float
 
@@ -85,6 +86,7 @@ def run_case(scenario: Scenario, case: Case, seed: int, steps: int) -> tuple[Run
         mean_deviation_energy=met.mean_deviation_energy,
         mean_edges=met.mean_edges,
         mean_iterations=met.mean_iterations,
+        mean_vehicle_iterations=met.mean_vehicle_iterations,
         total_fallbacks=met.total_fallbacks,
         median_compute_ms=met.median_compute_ms,
     )

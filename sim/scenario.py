@@ -35,7 +35,7 @@ from groundstation.config import Rule as _Rule
 from groundstation.config import TomlParser as _Parser
 from groundstation.config import dataclass_values, parse_toml
 from groundstation.config import kind_of as _kind
-from groundstation.control.params import SEPARATION_MODES, AdmmParams, FlockParams
+from groundstation.control.params import SEPARATION_MODES, STOP_RULES, AdmmParams, FlockParams
 from groundstation.control.types import FlockState, Obstacle, Reference
 from groundstation.errors import ConfigError
 
@@ -356,6 +356,7 @@ _ADMM_RULES: dict[str, _Rule] = {
         lambda v: v in SEPARATION_MODES,
         f"must be one of {', '.join(SEPARATION_MODES)}",
     ),
+    "stop": (lambda v: v in STOP_RULES, f"must be one of {', '.join(STOP_RULES)}"),
 }
 
 

@@ -13,20 +13,25 @@ messages below, through a :class:`Transport`. One control step is
    ``average`` the plans of i received from its neighbours into z_i (23) and send
    z_i back; ``update`` λ_i (24) and report the residual of (12);
 4. ``finish_step``: apply u_i(k) from the last solution, or a fallback.
+
+With the local stop (``AdmmParams.stop = "local"``) a neighbour j may stop iterating
+before i does; i is told so (``neighbours_stopped``) and from then on takes j's last
+messages, its plan x_ij and its z_j, as final: it sends j nothing more and j sends
+nothing more.
 """
 
 from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from groundstation.control.model import DoubleIntegrator, TerminalDesign
-from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.control.params import AdmmParams, FlockParams, StopRule
 from groundstation.control.problem import (
     ProblemData,
     ProblemStructure,
@@ -324,6 +329,22 @@ class LocalController:
         self._solver_ms = 0.0
         self._solves = 0
         self._iteration = 0
+        self._final: set[int] = set()  # members that stopped: their last messages are final
+        self._plans_of_me: dict[int, FloatArray] = {}  # last x_ij from each neighbour j
+
+    @property
+    def iteration(self) -> int:
+        """ADMM iterations (solves of P_i) run so far this step."""
+        return self._iteration
+
+    @property
+    def members(self) -> tuple[int, ...]:
+        """{i} ∪ N_i(k) of this step, i first."""
+        return self._members
+
+    def neighbours_stopped(self, stopped: Sequence[int]) -> None:
+        """Neighbours in ``stopped`` iterate no more: their last messages are final."""
+        self._final.update(j for j in stopped if j in self._members[1:])
 
     def current_qp(self) -> QpMatrices:
         """The QP of the next solve (only g differs from the previous one)."""
@@ -355,28 +376,41 @@ class LocalController:
         return [
             PlanMessage(self.vehicle, j, self._k, self._iteration, self._plans[a])
             for a, j in enumerate(self._members)
-            if a > 0
+            if a > 0 and j not in self._final
         ]
 
     # -- phase 3: (23) -------------------------------------------------------------------
     def average(self, plans_of_me: Sequence[PlanMessage]) -> list[ConsensusMessage]:
-        """z_i = mean of x_ii and every neighbour's plan of i (23); messages for N_i."""
-        mine = [p.plan for p in plans_of_me if p.k == self._k and p.iteration == self._iteration]
-        if mine:
-            z_i = frozen_array((self._plans[0] + np.sum(mine, axis=0)) / (1 + len(mine)))
+        """z_i = mean of x_ii and every neighbour's plan of i (23); messages for N_i.
+
+        A neighbour that stopped contributes its last plan of i; one that sent nothing
+        this iteration (it failed) contributes nothing.
+        """
+        fresh = {
+            p.sender: p.plan
+            for p in plans_of_me
+            if p.k == self._k and p.iteration == self._iteration
+        }
+        self._plans_of_me.update(fresh)
+        senders = sorted(fresh.keys() | (self._final & self._plans_of_me.keys()))
+        if senders:
+            mine = np.sum([self._plans_of_me[j] for j in senders], axis=0)
+            z_i = frozen_array((self._plans[0] + mine) / (1 + len(senders)))
         else:
             z_i = self._plans[0]  # a read-only view
         self._z[0] = z_i
         return [
             ConsensusMessage(self.vehicle, j, self._k, self._iteration, z_i)
             for j in self._members[1:]
+            if j not in self._final
         ]
 
     # -- phase 4: (24) and (12) ----------------------------------------------------------
     def update(self, consensus: Sequence[ConsensusMessage]) -> float:
         """Take z_j of the neighbours, update λ_i (24); return the residual of (12).
 
-        The residual is max over members j and steps t of ||x_ji(t) - z_j(t)||₂.
+        The residual is max over members j and steps t of ||x_ji(t) - z_j(t)||₂; the z_j
+        of a neighbour that stopped stays its last one.
         """
         index = {j: a for a, j in enumerate(self._members)}
         for msg in consensus:
@@ -400,6 +434,37 @@ class LocalController:
         return LocalResult(
             frozen_array(u), fallback, self._infeasible, self._solver_ms, self._solves
         )
+
+
+def stopping_vehicles(
+    rule: StopRule,
+    epsilon: float,
+    iterating: Collection[int],
+    residuals: Mapping[int, float],
+    neighbours: Mapping[int, Collection[int]],
+) -> frozenset[int]:
+    """The vehicles of ``iterating`` that stop after this ADMM iteration by (12).
+
+    Args:
+        rule: ``"global"``: all stop once every residual is <= ε; ``"local"``: vehicle i
+            stops once its residual and those of its neighbours N_i are <= ε.
+        epsilon: ε of (12), in state units (m and m/s).
+        iterating: Vehicles still iterating.
+        residuals: Vehicle → its latest residual of (12) (a vehicle that stopped keeps
+            its last one); a vehicle missing here (it failed) holds nobody back.
+        neighbours: Vehicle → N_i(k).
+
+    The iteration cap and deadlines are the caller's.
+    """
+    if rule == "global":
+        done = all(r <= epsilon for r in residuals.values())
+        return frozenset(iterating) if done else frozenset()
+    return frozenset(
+        i
+        for i in iterating
+        if residuals.get(i, math.inf) <= epsilon
+        and all(residuals[j] <= epsilon for j in neighbours[i] if j in residuals)
+    )
 
 
 def _govern(u: list[float], p: list[float], umax: float, vmax: float, ts: float) -> list[float]:
@@ -449,4 +514,5 @@ __all__ = [
     "StateAnnouncement",
     "Transport",
     "brake_input",
+    "stopping_vehicles",
 ]

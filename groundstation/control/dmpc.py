@@ -19,6 +19,7 @@ from groundstation.control.admm import (
     Message,
     PlanMessage,
     StateAnnouncement,
+    stopping_vehicles,
 )
 from groundstation.control.graph import neighbour_sets
 from groundstation.control.model import (
@@ -92,7 +93,11 @@ class DmpcController:
     def step(
         self, state: FlockState, reference: Reference, obstacles: Sequence[Obstacle]
     ) -> ControlOutput:
-        """One sample of Algorithm 1: ADMM rounds until (12) holds or the cap is hit."""
+        """One sample of Algorithm 1: ADMM rounds until (12) holds or the cap is hit.
+
+        ``stats.iterations`` counts rounds (the most any vehicle ran),
+        ``stats.mean_vehicle_iterations`` the solves of P_i per vehicle.
+        """
         start = time.perf_counter()
         n = state.n
         if n != len(self.controllers):
@@ -118,25 +123,36 @@ class DmpcController:
             anns = [m for m in inbox if isinstance(m, StateAnnouncement)]
             ctrl.begin_step(ref, anns, obs_pos, obs_r)
 
-        residual = np.inf
+        # (12) after each iteration, for the whole flock or per neighbourhood
+        # (AdmmParams.stop); a vehicle that stops solves no more and its neighbours take
+        # its last messages as final.
+        iterating = list(range(n))
+        last: dict[int, float] = {}
         iterations = 0
-        residuals: list[float] = []
         for iterations in range(1, self.admm.max_iterations + 1):  # noqa: B007
-            for ctrl in self.controllers:
-                for plan in ctrl.solve():
+            for i in iterating:
+                for plan in self.controllers[i].solve():
                     transport.send(plan)
-            for ctrl, inbox in zip(self.controllers, self._inboxes(transport), strict=True):
-                plans = [m for m in inbox if isinstance(m, PlanMessage)]
-                for z in ctrl.average(plans):
+            inboxes = self._inboxes(transport)
+            for i in iterating:
+                plans = [m for m in inboxes[i] if isinstance(m, PlanMessage)]
+                for z in self.controllers[i].average(plans):
                     transport.send(z)
-            residuals = []
-            for ctrl, inbox in zip(self.controllers, self._inboxes(transport), strict=True):
-                zs = [m for m in inbox if isinstance(m, ConsensusMessage)]
-                residuals.append(ctrl.update(zs))
-            residual = max(residuals)
-            if residual <= self.admm.epsilon:  # (12) for every controller
+            inboxes = self._inboxes(transport)
+            for i in iterating:
+                zs = [m for m in inboxes[i] if isinstance(m, ConsensusMessage)]
+                last[i] = self.controllers[i].update(zs)
+            stopped = stopping_vehicles(
+                self.admm.stop, self.admm.epsilon, iterating, last, dict(enumerate(neighbours))
+            )
+            iterating = [i for i in iterating if i not in stopped]
+            if not iterating:
                 break
-        self.last_residuals = residuals
+            for i in iterating:
+                self.controllers[i].neighbours_stopped(sorted(stopped))
+        residual = max(last.values())
+        self.last_residuals = [last[i] for i in range(n)]
+        vehicle_iterations = [ctrl.iteration for ctrl in self.controllers]
 
         results = [ctrl.finish_step() for ctrl in self.controllers]
         self._k += 1
@@ -144,6 +160,7 @@ class DmpcController:
         mask = np.array([r.fallback for r in results])
         stats = ControlStats(
             iterations=iterations,
+            mean_vehicle_iterations=float(np.mean(vehicle_iterations)),
             residual=float(residual),
             converged=bool(residual <= self.admm.epsilon),
             compute_ms=1e3 * (time.perf_counter() - start),

@@ -196,6 +196,8 @@ class RunMetrics:
         mean_edges: Mean |E(k)|.
         mean_iterations: Mean ADMM iterations per step.
         max_iterations: Largest ADMM iteration count of one step.
+        mean_vehicle_iterations: Mean over steps of the ADMM iterations per vehicle
+            (with a local stop, fewer than ``mean_iterations``).
         max_residual: Largest final consensus residual of one step.
         total_fallbacks: Sum over steps of the vehicles that applied a fallback.
         total_infeasible: Sum over steps of QPs reported infeasible or unsolved.
@@ -220,6 +222,7 @@ class RunMetrics:
     mean_edges: float
     mean_iterations: float
     max_iterations: int
+    mean_vehicle_iterations: float
     max_residual: float
     total_fallbacks: int
     total_infeasible: int
@@ -298,6 +301,7 @@ def summarize(
         mean_edges=float(np.mean(series["edges"])),
         mean_iterations=float(np.mean(iterations)),
         max_iterations=int(max(r.stats.iterations for r in records)),
+        mean_vehicle_iterations=float(np.mean([r.stats.mean_vehicle_iterations for r in records])),
         max_residual=float(max(r.stats.residual for r in records)),
         total_fallbacks=int(sum(r.stats.fallbacks for r in records)),
         total_infeasible=int(sum(r.stats.infeasible for r in records)),

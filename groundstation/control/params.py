@@ -12,6 +12,8 @@ from typing import Literal
 Tightening = Literal["none", "lemma1"]
 SeparationMode = Literal["coupled", "split", "coupled+own"]
 SEPARATION_MODES: tuple[SeparationMode, ...] = ("coupled", "split", "coupled+own")
+StopRule = Literal["local", "global"]
+STOP_RULES: tuple[StopRule, ...] = ("local", "global")
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,6 +70,11 @@ class AdmmParams:
             (docs/paper-notes.md).
         margin_m: Planning buffer: the local problems ask for r_n + margin between
             flock mates (the checks still use r_n - α).
+        stop: Where the stop criterion (12) is checked. ``"local"``: vehicle i stops
+            iterating once its own residual and those of all its neighbours are <= ε
+            (its neighbours then take its last messages as final); ``"global"``: every
+            vehicle stops once all residuals of the flock are <= ε. Both stop at the
+            iteration cap (docs/paper-notes.md).
     """
 
     rho: float = 1000.0
@@ -77,3 +84,4 @@ class AdmmParams:
     warm_start_multipliers: bool = True
     separation: SeparationMode = "coupled"
     margin_m: float = 0.0
+    stop: StopRule = "global"

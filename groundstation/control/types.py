@@ -111,7 +111,10 @@ class ControlStats:
     """What one control step of a flock controller cost and how it ended.
 
     Attributes:
-        iterations: ADMM iterations run (1 for single-shot controllers).
+        iterations: ADMM iterations run (1 for single-shot controllers); with a local
+            stop the most any vehicle ran.
+        mean_vehicle_iterations: ADMM iterations per vehicle (solves of its P_i),
+            averaged over the flock (1 for single-shot controllers).
         residual: Final consensus residual max_j ||x_j - z_j|| of (12); 0 if not ADMM.
         converged: Whether the stop criterion residual <= ε was met.
         compute_ms: Wall time of the whole step in milliseconds.
@@ -122,6 +125,7 @@ class ControlStats:
 
     iterations: int = 1
     residual: float = 0.0
+    mean_vehicle_iterations: float = 1.0
     converged: bool = True
     compute_ms: float = 0.0
     solver_ms: float = 0.0

@@ -6,8 +6,11 @@ multipliers and plans). No other thread touches it: the worker hears of a new st
 a :class:`StepCommand` in its mailbox, talks to its neighbours only through ADMM
 messages (22)-(24) in their mailboxes, and reports its residual of (12) and its result
 to the coordinator's mailbox. The coordinator (:class:`ThreadedDmpc`, on the station's
-control thread) answers every iteration with a :class:`Decision` (stop when every
-residual is <= ε, as (12) requires of all vehicles) and collects the results.
+control thread) answers every iteration with a :class:`Decision` for each worker still
+iterating (the stop criterion (12) as ``AdmmParams.stop`` reads it: for the whole flock,
+or for the worker's neighbourhood, :func:`~groundstation.control.admm.stopping_vehicles`)
+and collects the results. A worker that stops finishes its step at once; the decisions
+of its neighbours name it, and they take its last messages as final.
 
 Every wait has the step's deadline: a worker that is late or dead delays nobody past
 it. Its neighbours carry on with the plans they have; its own vehicle gets no result
@@ -30,6 +33,7 @@ from groundstation.control.admm import (
     LocalResult,
     PlanMessage,
     StateAnnouncement,
+    stopping_vehicles,
 )
 from groundstation.control.dmpc import DmpcController
 from groundstation.control.graph import neighbour_sets
@@ -78,11 +82,20 @@ class ResidualReport:
 
 @dataclass(frozen=True, slots=True)
 class Decision:
-    """Whether to stop after iteration ``iteration`` (coordinator → worker)."""
+    """Whether to stop after iteration ``iteration`` (coordinator → worker).
+
+    Attributes:
+        k: Step index.
+        iteration: ADMM iteration (1-based).
+        stop: Whether the worker stops iterating.
+        stopped_neighbours: Neighbours that stop after this iteration: their last
+            messages are final.
+    """
 
     k: int
     iteration: int
     stop: bool
+    stopped_neighbours: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -223,6 +236,9 @@ class ControllerWorker:
             )
             if not decision or decision[0].stop:
                 break
+            gone = decision[0].stopped_neighbours
+            ctrl.neighbours_stopped(gone)
+            members = tuple(j for j in members if j not in gone)
         return ctrl.finish_step(), iterations
 
 
@@ -270,13 +286,22 @@ def _later(msg: object, k: int, phase: int) -> bool:
 # --------------------------------------------------------------------------- coordinator
 
 
-def _report_or_result(k: int, iteration: int) -> Callable[[object], bool]:
+def _report_or_result(
+    k: int, iteration: int, iterating: frozenset[int]
+) -> Callable[[object], bool]:
+    # A result of a worker still iterating means it raised instead of reporting.
     report = _of(ResidualReport, k, iteration)
-    return lambda m: report(m) or (isinstance(m, WorkerResult) and m.k == k)
+    return lambda m: (
+        report(m) or (isinstance(m, WorkerResult) and m.k == k and m.sender in iterating)
+    )
 
 
 def _report_after(k: int, iteration: int) -> Callable[[object], bool]:
-    return lambda m: isinstance(m, ResidualReport) and m.k == k and m.iteration > iteration
+    # Later reports, and the results of workers that stopped (taken after the loop).
+    return lambda m: (
+        (isinstance(m, ResidualReport) and m.k == k and m.iteration > iteration)
+        or (isinstance(m, WorkerResult) and m.k == k)
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -289,8 +314,9 @@ class FlockStepResult:
         infeasible: Infeasible QP solves in the step.
         errors: Vehicle index → error text of a worker that raised.
         late: Vehicles whose worker did not answer by the deadline.
-        iterations: ADMM iterations of the step (the coordinator's count).
-        residual: Largest residual reported in the last iteration.
+        iterations: ADMM iterations of the step (the coordinator's count: the most any
+            worker ran).
+        residual: Largest of the workers' last residuals.
         compute_ms: Wall time of the step.
         solver_ms: Time inside QP solvers, summed over workers.
     """
@@ -304,6 +330,7 @@ class FlockStepResult:
     residual: float
     compute_ms: float
     solver_ms: float
+    vehicle_iterations: Mapping[int, int]
 
 
 ControllerFactory = Callable[[FlockParams, AdmmParams, int], Sequence[LocalController]]
@@ -401,15 +428,17 @@ class ThreadedDmpc:
             )
 
         iterations = 0
-        residual = 0.0
         finished: dict[int, WorkerResult] = {}
-        running = set(active)
+        running = set(active)  # workers whose result is still to come
+        iterating = set(active)  # workers that still iterate
+        neighbours = {i: {active[b] for b in local[a]} for a, i in enumerate(active)}
+        last: dict[int, float] = {}  # each worker's latest residual of (12)
         iteration_start = self._clock()
         for it in range(1, self.admm.max_iterations + 1):
             msgs = self._coordinator.collect(
-                _report_or_result(k, it),
+                _report_or_result(k, it, frozenset(iterating)),
                 _report_after(k, it),
-                running,
+                iterating,
                 deadline_s,
             )
             reports = [m for m in msgs if isinstance(m, ResidualReport)]
@@ -417,22 +446,33 @@ class ThreadedDmpc:
                 if isinstance(m, WorkerResult):  # it raised (or ended) instead of reporting
                     finished[m.sender] = m
                     running.discard(m.sender)
+                    iterating.discard(m.sender)
+                    last.pop(m.sender, None)  # it holds nobody back
             if not reports:
                 break
             iterations = it
-            residual = max(r.residual for r in reports)
+            last.update((r.sender, r.residual) for r in reports)
             now = self._clock()
             last_iteration_s = now - iteration_start
             iteration_start = now
-            stop = (
-                residual <= self.admm.epsilon  # (12) for every vehicle
-                or it == self.admm.max_iterations
-                or len(reports) < len(running)  # someone is late: finish by the deadline
+            stop_all = (
+                it == self.admm.max_iterations
+                or len(reports) < len(iterating)  # someone is late: finish by the deadline
                 or now + 1.5 * last_iteration_s > worker_deadline  # no time for another
             )
-            for r in reports:
-                self._boxes[r.sender].put(Decision(k, it, stop))
-            if stop:
+            reporting = {r.sender for r in reports}
+            stopped = (
+                frozenset(reporting)
+                if stop_all
+                else stopping_vehicles(
+                    self.admm.stop, self.admm.epsilon, reporting, last, neighbours
+                )
+            )
+            for r in sorted(reporting):
+                gone = tuple(sorted(neighbours[r] & stopped))
+                self._boxes[r].put(Decision(k, it, r in stopped, gone))
+            iterating -= stopped
+            if not iterating:
                 break
         for msg in finished.values():
             if on_result is not None:
@@ -455,9 +495,10 @@ class ThreadedDmpc:
             errors={i: r.error for i, r in finished.items() if r.error is not None},
             late=tuple(i for i in active if i not in finished),
             iterations=iterations,
-            residual=residual,
+            residual=max(last.values(), default=0.0),
             compute_ms=1e3 * (self._clock() - start),
             solver_ms=sum(r.result.solver_ms for r in finished.values() if r.result is not None),
+            vehicle_iterations={i: r.iterations for i, r in finished.items()},
         )
 
 
