@@ -66,12 +66,15 @@ class OlfatiSaberGains:
 
     * ``c1_gamma = ū``: the bounded pull σ_1 saturates beyond about 1 m, so c1γ is the
       pull itself; less leaves vehicles stuck behind the obstacle for tens of seconds;
-    * ``c2_gamma`` well below ``2 sqrt(c1_gamma)``: the γ-damping also slows the escape
-      from the unstable equilibrium behind the obstacle and the catch-up afterwards
-      (at most ``c1γ / c2γ`` m/s faster than the reference); the α-consensus damps the
-      relative motion instead;
-    * ``c1_alpha = 2``, ``c2_alpha = 3`` (about ``2 sqrt(c1_alpha)``): stiffer or weaker
-      lattices gave more close encounters or longer lags;
+    * ``c2_gamma = 2.5``, a little below ``2 sqrt(c1_gamma)``, and a strong α-consensus
+      ``c2_alpha = 9``: the flock keeps its lattice at d = r_n while it gathers. With the
+      earlier c2γ = 0.7, c2α = 3 the vehicles rushed in at up to c1γ / c2γ ≈ 2.9 m/s
+      faster than the reference and squeezed to 2 m while forming; over 30 random starts
+      of 300 steps the smallest separation goes from 1.99 to 4.14 m, the mean e(k) from
+      6.19 to 5.95 and that of the last 20 % from 5.57 to 5.62 (docs/paper-notes.md,
+      "The Olfati-Saber baseline");
+    * ``c1_alpha = 2``: stiffer or weaker lattices gave more close encounters or longer
+      lags;
     * ``beta_distance_ratio = 0.4`` (d' = 2 m for r_n = 5 m): with Olfati-Saber's
       example 0.2 (d' = 1 m) vehicles pressed by the pull entered the obstacle by up to
       0.4 m, because the β-gradient vanishes at contact (the σ-norm gradient is ∝ the
@@ -95,11 +98,11 @@ class OlfatiSaberGains:
     """
 
     c1_alpha: float = 2.0
-    c2_alpha: float = 3.0
+    c2_alpha: float = 9.0
     c1_beta: float = 20.0
     c2_beta: float = 4.0
     c1_gamma: float = 2.0
-    c2_gamma: float = 0.7
+    c2_gamma: float = 2.5
     epsilon: float = 0.1
     a: float = 5.0
     b: float = 5.0

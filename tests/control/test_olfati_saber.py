@@ -546,8 +546,8 @@ def test_flock_tracks_the_moving_reference(dim: int) -> None:
     assert run["obstacle"] >= 5.0
     assert run["speed"] <= PARAMS.max_speed_mps + TOL
     assert run["input"] <= PARAMS.max_accel_mps2 + TOL
-    # Olfati-Saber does not enforce r_n: the flock, pulled together from rest, squeezes
-    # below the lattice distance for a while (about 2 m at worst in these runs).
+    # Olfati-Saber does not enforce r_n: the lattice is a soft equilibrium, and pairs
+    # come closer than d while the flock gathers or goes round the obstacle.
     assert run["separation"] > 0.3 * PARAMS.r_sep_m
 
 
@@ -566,3 +566,27 @@ def test_flock_passes_the_obstacle_on_the_reference_path(dim: int, seed: int) ->
     assert run["speed"] <= PARAMS.max_speed_mps + TOL
     assert run["input"] <= PARAMS.max_accel_mps2 + TOL
     assert run["separation"] > 0.3 * PARAMS.r_sep_m
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_baseline_keeps_its_lattice_at_r_n_on_the_paper_scenario(seed: int) -> None:
+    """A fair baseline: the flock keeps the lattice distance d = r_n while it forms and
+    after, instead of being squeezed by the navigational pull, and still tracks."""
+    from groundstation.control.metrics import time_series
+    from sim.runner import run_scenario
+    from sim.scenario import load_builtin, with_overrides
+
+    sc = with_overrides(load_builtin("paper"), seed=seed, steps=300)
+    res = run_scenario(sc, OlfatiSaberController(sc.flock))
+    r_n = sc.flock.r_sep_m
+    separation = time_series(res.records, sc.flock)["min_separation_m"]
+    assert separation.min() >= 0.75 * r_n  # the old gains squeezed it to 0.4 r_n
+    nearest = []
+    for rec in res.records[-50:]:
+        q = rec.position_m
+        gaps = np.linalg.norm(q[:, None] - q[None], axis=-1) + np.diag(np.full(len(q), np.inf))
+        nearest.append(gaps.min(axis=1).mean())
+    assert 0.95 * r_n <= float(np.mean(nearest)) <= 1.1 * r_n  # a lattice at d = r_n
+    last = res.records[-1]
+    lag = np.linalg.norm(last.position_m.mean(axis=0) - last.reference.position_m)
+    assert lag < 1.0
