@@ -173,12 +173,24 @@ class ControllerWorker:
         return self._thread.is_alive()
 
     def _run(self) -> None:
+        done = -1  # the last step run
+        early: list[object] = []  # neighbours' messages of a step whose command is not in
         while True:
             msg = self._box.get(self._clock() + 3600.0)
             if isinstance(msg, _Shutdown):
                 return
             if not isinstance(msg, StepCommand):
-                continue  # a message of a step that is over
+                # A neighbour that got its command first may already have announced the
+                # next step: keep that for it; drop what belongs to a step that is over.
+                mk = getattr(msg, "k", None)
+                if isinstance(mk, int) and mk > done:
+                    early.append(msg)
+                continue
+            done = msg.k
+            for m in early:  # back into the mailbox, for the step's own phases
+                if getattr(m, "k", None) == msg.k:
+                    self._box.put(m)
+            early = [m for m in early if getattr(m, "k", -1) > msg.k]
             try:
                 result, iterations = self._step(msg)
                 error = None
