@@ -19,6 +19,7 @@ from groundstation.control.admm import (
     PlanMessage,
     StateAnnouncement,
     brake_input,
+    stopping_vehicles,
 )
 from groundstation.control.centralized import CentralizedController
 from groundstation.control.dmpc import DmpcController
@@ -359,3 +360,90 @@ def test_no_infeasible_local_problem_while_the_network_is_unchanged() -> None:
             )
 
     run_scenario(scenario, ctrl, steps=4, on_step=check)
+
+
+# --- the stop criterion (12): for the flock or per neighbourhood -------------------------
+
+
+def test_stopping_vehicles_reads_12_per_neighbourhood_or_for_the_flock() -> None:
+    path = {0: {1}, 1: {0, 2}, 2: {1, 3}, 3: {2}}  # 0 - 1 - 2 - 3
+    residuals = {0: 0.01, 1: 0.02, 2: 0.5, 3: 0.03}
+    everyone = set(path)
+    # Vehicle 0's neighbourhood {0, 1} is converged; 1 and 3 have 2 as a neighbour.
+    assert stopping_vehicles("local", 0.1, everyone, residuals, path) == {0}
+    assert stopping_vehicles("global", 0.1, everyone, residuals, path) == set()
+    converged = {i: 0.01 for i in path}
+    assert stopping_vehicles("local", 0.1, everyone, converged, path) == everyone
+    assert stopping_vehicles("global", 0.1, everyone, converged, path) == everyone
+    # A vehicle that stopped keeps its last residual; one that failed holds nobody back.
+    stopped_3 = {0: 0.01, 1: 0.02, 2: 0.05, 3: 0.5}
+    assert stopping_vehicles("local", 0.1, {2}, stopped_3, path) == set()
+    failed_3 = {0: 0.01, 1: 0.02, 2: 0.05}
+    assert stopping_vehicles("local", 0.1, {1, 2}, failed_3, path) == {1, 2}
+
+
+def _two_groups() -> tuple[FlockState, Reference]:
+    """A pair at rest around the reference and, 60 m away, six vehicles forming."""
+    paper = load_builtin("paper")
+    near = np.array([[-3.0, 0.0], [3.0, 0.0]])
+    far = paper.initial_state.position_m[:6] + np.array([60.0, 0.0])
+    q = np.vstack([near, far])
+    return FlockState(q, np.zeros_like(q)), Reference(np.zeros(2), np.array([1.0, 1.0]))
+
+
+def test_local_stop_lets_a_converged_group_stop_while_a_far_group_iterates() -> None:
+    paper = load_builtin("paper")
+    state, reference = _two_groups()
+    assert not set(neighbour_sets(state.position_m, paper.flock.r_comm_m)[0]) - {1}
+    counts = {}
+    for stop in ("global", "local"):
+        admm = AdmmParams(**{**_admm_fields(paper.admm), "stop": stop})
+        ctrl = DmpcController(paper.flock, admm, state.n)
+        out = ctrl.step(state, reference, ())
+        counts[stop] = [c.iteration for c in ctrl.controllers]
+        assert out.stats.iterations == max(counts[stop])
+        assert out.stats.mean_vehicle_iterations == pytest.approx(np.mean(counts[stop]))
+        assert out.stats.converged and max(ctrl.last_residuals) <= admm.epsilon
+    rounds = max(counts["global"])
+    assert rounds > 1  # the far group needs more than one iteration
+    assert counts["global"] == [rounds] * state.n  # everyone iterates as long as the slowest
+    assert counts["local"][:2] == [1, 1]  # the converged pair stops after one
+    assert max(counts["local"][2:]) == rounds  # the far group iterates as before
+    assert sum(counts["local"]) < sum(counts["global"])
+
+
+def _admm_fields(admm: AdmmParams) -> dict[str, object]:
+    return {name: getattr(admm, name) for name in AdmmParams.__dataclass_fields__}
+
+
+def test_a_stopped_neighbours_last_messages_are_final() -> None:
+    """After j stops, i sends j nothing, averages j's last plan of i into z_i (23) and
+    keeps j's last z_j in its residual of (12)."""
+    paper = load_builtin("paper")
+    flock = paper.flock
+    ctrl = DmpcController(flock, paper.admm, 2)
+    ci, cj = ctrl.controllers
+    x = np.array([[0.0, 0.0, 1.0, 0.0], [5.5, 0.0, -1.0, 0.0]])  # closing in
+    ref = reference_trajectory(ctrl.model, np.array([2.75, 0.0, 0.0, 0.0]), flock.horizon)
+    no_obstacles = (np.zeros((0, flock.horizon, 2)), np.zeros(0))
+    to_j = ci.announce(0, x[0], ref, (1,))
+    to_i = cj.announce(0, x[1], ref, (0,))
+    ci.begin_step(ref, to_i, *no_obstacles)
+    cj.begin_step(ref, to_j, *no_obstacles)
+    of_j, of_i = ci.solve(), cj.solve()  # x_ji by i, x_ij by j
+    z_i, z_j = ci.average(of_i), cj.average(of_j)
+    ci.update(z_j)
+    cj.update(z_i)
+    ci.neighbours_stopped([1])  # j stops after iteration 1
+    assert ci.solve() == []  # nothing more for j
+    assert ci.average([]) == []
+    residual = ci.update([])
+    plans = ci._plans  # x_ii, x_ji of i's second solve
+    z_i_now = (plans[0] + of_i[0].plan) / 2  # (23) with j's last plan of i
+    z_j_last = z_j[0].plan
+    expected = max(
+        float(np.max(np.linalg.norm(plans[0] - z_i_now, axis=1))),
+        float(np.max(np.linalg.norm(plans[1] - z_j_last, axis=1))),
+    )
+    assert residual == pytest.approx(expected, abs=1e-12)
+    assert ci.iteration == 2 and cj.iteration == 1

@@ -27,6 +27,7 @@ def _run_both(scenario, steps: int):
     n = scenario.initial_state.n
     ref = DmpcController(scenario.flock, scenario.admm, n)
     threaded = ThreadedDmpc(scenario.flock, scenario.admm, n)
+    local_stops = 0
     try:
         state = scenario.initial_state
         reference = scenario.reference
@@ -44,15 +45,22 @@ def _run_both(scenario, steps: int):
             u = np.vstack([res.inputs[i] for i in range(n)])
             worst = max(worst, float(np.max(np.abs(u - out.input_mps2))))
             assert res.iterations == out.stats.iterations
+            each = [c.iteration for c in ref.controllers]
+            assert [res.vehicle_iterations[i] for i in range(n)] == each
+            local_stops += len(set(each)) > 1
             state = step_flock(state, out.input_mps2, scenario.flock.sample_time_s)
             reference = reference.at(scenario.flock.sample_time_s)
+        if scenario.admm.stop == "local":
+            assert local_stops > 0  # some step had vehicles stop before others
         return worst
     finally:
         threaded.close()
 
 
-def test_threaded_workers_apply_the_inputs_of_the_synchronous_controller(paper) -> None:
-    assert _run_both(paper, steps=8) < 1e-9
+@pytest.mark.parametrize("stop", ["global", "local"])
+def test_threaded_workers_apply_the_inputs_of_the_synchronous_controller(paper, stop) -> None:
+    scenario = dataclasses.replace(paper, admm=dataclasses.replace(paper.admm, stop=stop))
+    assert _run_both(scenario, steps=12) < 1e-9
 
 
 class _Raising(LocalController):

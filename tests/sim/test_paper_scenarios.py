@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -14,18 +16,24 @@ from sim.scenario import load_builtin
 pytestmark = pytest.mark.slow
 
 
-def _run(controller: str) -> RunResult:
+def _run(controller: str, stop: str | None = None) -> RunResult:
     sc = load_builtin("paper")
-    return run_scenario(sc, make_controller(controller, sc.flock, sc.admm, sc.initial_state.n))
+    admm = sc.admm if stop is None else dataclasses.replace(sc.admm, stop=stop)
+    return run_scenario(sc, make_controller(controller, sc.flock, admm, sc.initial_state.n))
 
 
-def _assert_limits_and_tracking(result: RunResult) -> None:
+def _assert_limits(result: RunResult) -> None:
     f = result.scenario.flock
     m = result.metrics
     assert m.steps == 300
     assert m.max_speed_mps <= f.max_speed_mps + 1e-6
     assert m.max_input_mps2 <= f.max_accel_mps2 + 1e-6
     assert m.obstacle_violations == 0
+
+
+def _assert_limits_and_tracking(result: RunResult) -> None:
+    _assert_limits(result)
+    f = result.scenario.flock
     # Every vehicle tracks the same point, so e(k) settles to the size of the packed
     # flock rather than to zero: steady over the last fifth of the run, well below e(0).
     e = time_series(result.records, f)["tracking_error"]
@@ -44,9 +52,16 @@ def test_centralized_mpc_flies_the_paper_scenario_without_a_violation() -> None:
     assert result.metrics.total_fallbacks == 0
 
 
-def test_dmpc_flies_the_paper_scenario_within_limits_and_without_fallback() -> None:
-    result = _run("dmpc")
-    _assert_limits_and_tracking(result)
+@pytest.mark.parametrize("stop", ["global", "local"])
+def test_dmpc_flies_the_paper_scenario_within_limits_and_without_fallback(stop: str) -> None:
+    result = _run("dmpc", stop)
+    if stop == "global":
+        _assert_limits_and_tracking(result)
+    else:
+        # With the local stop the flock does not settle within 300 steps (e(k) still
+        # rises at the end; docs/paper-notes.md, "The stop criterion (12)"), so only the
+        # limits and the separation are asserted.
+        _assert_limits(result)
     assert result.metrics.total_fallbacks == 0
     assert result.metrics.total_infeasible == 0
     ctrl_alpha = lemma1_bounds(

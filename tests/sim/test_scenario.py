@@ -392,6 +392,8 @@ BAD_CASES: list[tuple[str, Callable[[dict[str, Any]], None], str]] = [
     ("bool steps", _set("scenario.steps", False), "scenario.steps"),
     ("float seed", _set("scenario.seed", 1.5), "scenario.seed"),
     ("tightening not a string", _set("admm.tightening", 1), "admm.tightening"),
+    ("unknown stop rule", _set("admm.stop", "everywhere"), "admm.stop"),
+    ("stop rule not a string", _set("admm.stop", True), "admm.stop"),
     ("vector not an array", _set("reference.position_m", 0.0), "reference.position_m"),
     ("vector of strings", _set("reference.position_m", ["0", "0"]), "reference.position_m"),
     ("obstacles not an array", _set("obstacles", {"position_m": [0, 0]}), "obstacles"),
