@@ -5,6 +5,7 @@ Run by hand, one at a time (the numbers are wall times of a single thread):
     python benchmarks/bench_dmpc.py --steps 300                      # the paper scenario
     python benchmarks/bench_dmpc.py --scaling                        # n x H, DMPC only
     python benchmarks/bench_dmpc.py --steps 40 --n 10 25 --horizon 10 15 --repeat 3
+    python benchmarks/bench_dmpc.py --scaling --stop local           # (12) per neighbourhood
 
 Every case is the paper scenario (``sim/scenarios/paper.toml``: its seed, ρ, ε, cap of
 ten ADMM iterations) with n vehicles placed at the paper's density: uniform in a
@@ -109,13 +110,18 @@ def daqp_timer() -> Iterator[type[_TimedModel]]:
         daqp.Model = original
 
 
-def run_case(name: str, sc: Scenario, epsilon: float | None = None) -> dict[str, Any]:
+def run_case(
+    name: str, sc: Scenario, epsilon: float | None = None, stop: str | None = None
+) -> dict[str, Any]:
     """One closed-loop run of controller ``name`` on ``sc`` and its timing figures.
 
     ``epsilon`` overrides the ADMM stop criterion (12); 0 runs every step to the cap.
+    ``stop`` overrides where (12) is checked (``"local"`` or ``"global"``).
     """
     n = sc.initial_state.n
     admm = sc.admm if epsilon is None else replace(sc.admm, epsilon=epsilon)
+    if stop is not None:
+        admm = replace(admm, stop=stop)
     ctrl = make_controller(name, sc.flock, admm, n)
     with daqp_timer() as timer:
         t0 = time.perf_counter()
@@ -125,6 +131,7 @@ def run_case(name: str, sc: Scenario, epsilon: float | None = None) -> dict[str,
     comp = np.array([r.stats.compute_ms for r in res.records])
     solver = np.array([r.stats.solver_ms for r in res.records])
     iters = np.array([r.stats.iterations for r in res.records])
+    vehicle_iters = np.array([r.stats.mean_vehicle_iterations for r in res.records])
     degree = np.array([2.0 * len(r.edges) / n for r in res.records])
     return {
         "controller": name,
@@ -138,6 +145,8 @@ def run_case(name: str, sc: Scenario, epsilon: float | None = None) -> dict[str,
         "solver_share": float(solver.sum() / max(comp.sum(), 1e-9)),
         "daqp_share": float(daqp_ms / max(comp.sum(), 1e-9)),
         "mean_admm_iterations": float(iters.mean()),
+        "mean_vehicle_iterations": float(vehicle_iters.mean()),
+        "stop": admm.stop,
         "mean_neighbours": float(degree.mean()),
         "epsilon": admm.epsilon,
         "fallbacks": int(sum(r.stats.fallbacks for r in res.records)),
@@ -162,6 +171,7 @@ def _print_row(row: dict[str, Any]) -> None:
         f"per vehicle {row['per_vehicle_ms']:6.2f} ms ({row['per_vehicle_iteration_ms']:.3f}"
         f"/iteration)  solver {100 * row['solver_share']:4.1f} %  "
         f"DAQP {100 * row['daqp_share']:4.1f} %  iterations {row['mean_admm_iterations']:.2f}"
+        f" (per vehicle {row['mean_vehicle_iterations']:.2f}, stop {row['stop']})"
         f"  neighbours {row['mean_neighbours']:.2f}",
         flush=True,
     )
@@ -172,8 +182,8 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     lines = [
         "| controller | n | H | median step [ms] | p95 [ms] | per vehicle [ms] "
         "| per vehicle and iteration [ms] | solver share | DAQP share "
-        "| ADMM iterations | neighbours |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| ADMM iterations | per vehicle | neighbours |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         share = "—" if r["controller"] == "olfati-saber" else f"{100 * r['solver_share']:.0f} %"
@@ -182,7 +192,8 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             f"| {r['controller']} | {r['n']} | {r['horizon']} | {r['median_step_ms']:.1f} "
             f"| {r['p95_step_ms']:.1f} | {r['per_vehicle_ms']:.2f} "
             f"| {r['per_vehicle_iteration_ms']:.3f} | {share} | {daqp_share} "
-            f"| {r['mean_admm_iterations']:.2f} | {r['mean_neighbours']:.2f} |"
+            f"| {r['mean_admm_iterations']:.2f} | {r['mean_vehicle_iterations']:.2f} "
+            f"| {r['mean_neighbours']:.2f} |"
         )
     return "\n".join(lines)
 
@@ -203,6 +214,9 @@ def main() -> None:
         action="store_true",
         help=f"n in {SCALING_N}, H in {SCALING_H}, DMPC, 15 steps (defaults)",
     )
+    ap.add_argument(
+        "--stop", choices=["local", "global"], default=None, help="where (12) is checked"
+    )
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     if args.scaling:
@@ -210,7 +224,8 @@ def main() -> None:
         hs = args.horizon or list(SCALING_H)
         controllers = args.controllers or ["dmpc"]
         steps = args.steps or 15
-        out = args.out or RESULTS / "bench_scaling.json"
+        suffix = "" if args.stop in (None, "global") else f"_{args.stop}"
+        out = args.out or RESULTS / f"bench_scaling{suffix}.json"
     else:
         ns = args.n or [PAPER_N]
         hs = args.horizon or [15]
@@ -222,7 +237,9 @@ def main() -> None:
         for h in hs:
             sc = scenario_for(n, h, steps, args.seed)
             for name in controllers:
-                row = _median_of([run_case(name, sc, args.epsilon) for _ in range(args.repeat)])
+                row = _median_of(
+                    [run_case(name, sc, args.epsilon, args.stop) for _ in range(args.repeat)]
+                )
                 rows.append(row)
                 _print_row(row)
     out.parent.mkdir(parents=True, exist_ok=True)
