@@ -74,9 +74,11 @@ def _one_raises(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalC
     return ctrls
 
 
-def test_a_worker_that_raises_is_reported_and_the_others_still_answer(paper) -> None:
+@pytest.mark.parametrize("stop", ["global", "local"])
+def test_a_worker_that_raises_is_reported_and_the_others_still_answer(paper, stop) -> None:
     n = paper.initial_state.n
-    threaded = ThreadedDmpc(paper.flock, paper.admm, n, controllers=_one_raises)
+    admm = dataclasses.replace(paper.admm, stop=stop)
+    threaded = ThreadedDmpc(paper.flock, admm, n, controllers=_one_raises)
     try:
         x = paper.initial_state.stacked()
         start = time.monotonic()
