@@ -337,11 +337,6 @@ class LocalController:
         """ADMM iterations (solves of P_i) run so far this step."""
         return self._iteration
 
-    @property
-    def members(self) -> tuple[int, ...]:
-        """{i} ∪ N_i(k) of this step, i first."""
-        return self._members
-
     def neighbours_stopped(self, stopped: Sequence[int]) -> None:
         """Neighbours in ``stopped`` iterate no more: their last messages are final."""
         self._final.update(j for j in stopped if j in self._members[1:])

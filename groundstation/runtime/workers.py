@@ -331,6 +331,8 @@ class FlockStepResult:
         residual: Largest of the workers' last residuals.
         compute_ms: Wall time of the step.
         solver_ms: Time inside QP solvers, summed over workers.
+        vehicle_iterations: Vehicle index → ADMM iterations (solves of P_i) its worker
+            ran, for every worker that answered in time.
     """
 
     inputs: Mapping[int, FloatArray]
