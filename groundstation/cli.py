@@ -168,6 +168,7 @@ def summary_table(result: RunResult, alpha_m: float) -> Table:
         ("deviation energy v(k), mean [m²]", f"{met.mean_deviation_energy:.3f}", ""),
         ("edges |E(k)|, mean", f"{met.mean_edges:.2f}", ""),
         ("ADMM iterations, mean / max", f"{met.mean_iterations:.2f} / {met.max_iterations}", ""),
+        ("ADMM iterations per vehicle, mean", f"{met.mean_vehicle_iterations:.2f}", ""),
         ("ADMM residual, max", f"{met.max_residual:.3g}", ""),
         ("fallbacks / infeasible QPs", f"{met.total_fallbacks} / {met.total_infeasible}", ""),
         (
