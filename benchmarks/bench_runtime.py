@@ -57,6 +57,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--vehicles", type=int, default=10)
     ap.add_argument("--minutes", type=float, default=5.0)
+    ap.add_argument(
+        "--no-align",
+        action="store_true",
+        help="the plain absolute schedule, not phase-locked to the poses",
+    )
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_runtime.json"))
     args = ap.parse_args()
     mission = _mission(args.vehicles, args.minutes)
@@ -67,6 +72,7 @@ def main() -> None:
             make_bridges(mission),
             progress=lambda line: print(line, file=sys.stderr),
             progress_interval_s=10.0,
+            align_to_poses=not args.no_align,
         )
         s = station.fly()
     gaps = {v.vehicle_id: v.max_setpoint_gap_s for v in s.vehicles}

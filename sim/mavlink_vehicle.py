@@ -745,7 +745,7 @@ class SimVehicle:
             self._was_ready = True
             self._statustext(mavlink2.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
             for msg_id in (MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT):
-                self._next_due_s[msg_id] = self._time_s
+                self._next_due_s[msg_id] = self._first_due(msg_id)
         if self._revert is not None and self._time_s >= self._revert[0]:
             _, back_to, failed = self._revert
             self._revert = None
@@ -1118,7 +1118,7 @@ class SimVehicle:
             self._restore_default_interval(msg_id)
         elif interval_us > 0.0:
             self._intervals_s[msg_id] = interval_us * 1e-6
-            self._next_due_s[msg_id] = self._time_s
+            self._next_due_s[msg_id] = self._first_due(msg_id)
         else:
             return mavlink2.MAV_RESULT_DENIED
         return mavlink2.MAV_RESULT_ACCEPTED
@@ -1127,7 +1127,22 @@ class SimVehicle:
         """Restore the default rate of ``msg_id``."""
         rate_hz = DEFAULT_STREAM_RATES_HZ[msg_id]
         self._intervals_s[msg_id] = 1.0 / rate_hz if rate_hz > 0.0 else None
-        self._next_due_s[msg_id] = self._time_s
+        self._next_due_s[msg_id] = self._first_due(msg_id)
+
+    def _first_due(self, msg_id: int, *, after_now: bool = False) -> float:
+        """The first multiple of the stream's interval on the boot clock not before now
+        (``after_now``: after now).
+
+        A fleet's vehicles share one clock, so streams at the same rate are in phase
+        across the fleet, as in lock-stepped SITL instances (and as a mocap frame
+        carries every body at once).
+        """
+        interval = self._intervals_s.get(msg_id)
+        if interval is None:
+            return self._time_s
+        if after_now:
+            return (math.floor(self._time_s / interval + 1e-9) + 1) * interval
+        return math.ceil(self._time_s / interval - 1e-9) * interval
 
     def _on_set_mode(self, msg: Any) -> None:
         if not self._targets_me(msg.target_system):
@@ -1278,8 +1293,10 @@ class SimVehicle:
             if interval is None or self._time_s < self._next_due_s[msg_id]:
                 continue
             due = self._next_due_s[msg_id] + interval
-            # Fell behind by more than an interval (a slow loop): restart, no burst.
-            self._next_due_s[msg_id] = due if due > self._time_s else self._time_s + interval
+            # Fell behind by more than an interval (a slow loop): skip ahead, no burst.
+            if due <= self._time_s:
+                due = self._first_due(msg_id, after_now=True)
+            self._next_due_s[msg_id] = due
             if msg_id == MSG_LOCAL_POSITION_NED and not self._pose_stream:
                 continue
             msg = self._build(msg_id)

@@ -13,8 +13,10 @@ period, one *cycle*:
    re-sending it at its own rate;
 5. post the cycle to the log thread.
 
-Cycles run on an absolute schedule (t0 + k T_s); how late each one starts, how long
-it takes and the pose-to-setpoint latency of every vehicle are measured and logged.
+Cycles run on an absolute schedule (t0 + k T_s) whose phase, while flocking, follows the
+arrival of the poses (:func:`next_cycle_start`), so a cycle computes on poses that have
+just arrived; how late each one starts, how long it takes and the pose-to-setpoint
+latency of every vehicle are measured and logged.
 """
 
 from __future__ import annotations
@@ -177,6 +179,36 @@ class FlightSummary:
     log_error: str | None
 
 
+POSE_GUARD_S = 0.004
+"""How long after the expected arrival of the flock's poses a phase-locked cycle starts:
+room for the bridges' threads to take in a burst of poses and for stream jitter."""
+
+
+def next_cycle_start(
+    deadline_s: float, end_s: float, period_s: float, newest_pose_s: float | None = None
+) -> float:
+    """When the next cycle starts: the absolute schedule, phase-locked to the poses.
+
+    Without poses the next cycle starts at this one's deadline (t0 + k T_s), or at its
+    end if it overran by more than a period (dropping the lost time instead of running
+    a burst of late cycles). With ``newest_pose_s``, the arrival of the newest pose the
+    cycle used, the next cycle starts :data:`POSE_GUARD_S` after the arrival one period
+    later, if that lies within half a period of the deadline and after the cycle's end:
+    pose streams repeat with the control period (a 100 Hz mocap, a 30 Hz LOCAL_POSITION_NED
+    at a 10 Hz cycle), so the cycle then starts on fresh poses instead of ones up to a
+    stream period old, which is most of the pose-to-setpoint latency otherwise. A stream
+    that does not repeat with the period only moves the phase around; any phase is as
+    good as the plain schedule's.
+    """
+    if end_s > deadline_s:  # overran: no phase to keep
+        return end_s if end_s - deadline_s > period_s else deadline_s
+    if newest_pose_s is not None:
+        start = newest_pose_s + period_s + POSE_GUARD_S
+        if abs(start - deadline_s) <= 0.5 * period_s and start > end_s:
+            return start
+    return deadline_s
+
+
 def _percentiles(values: Sequence[float]) -> tuple[float, float, float]:
     if not values:
         return (math.nan, math.nan, math.nan)
@@ -232,6 +264,8 @@ class Station:
             turns on the GIL anyway; on one core each hand-over is a cheap same-core
             wake-up instead of a cross-core one, which measured the DMPC step at
             about half the time with 10 vehicles (docs/benchmarks.md).
+        align_to_poses: Phase-lock the flocking cycles to the arrival of the poses
+            (:func:`next_cycle_start`); False: the plain absolute schedule.
     """
 
     def __init__(
@@ -248,6 +282,7 @@ class Station:
         interactive: bool = False,
         pin_cpu: bool = True,
         poses: PoseSource | None = None,
+        align_to_poses: bool = True,
     ) -> None:
         missing = [v.vehicle_id for v in mission.vehicles if v.vehicle_id not in bridges]
         if missing:
@@ -293,6 +328,8 @@ class Station:
         self._interactive = interactive
         self._poses = poses
         self._pin_cpu = pin_cpu
+        self._align = align_to_poses
+        self._newest_pose_s: float | None = None
         self._proceed = threading.Event()
         self._phase = "idle"
         self._paused = False
@@ -654,13 +691,14 @@ class Station:
             lateness = now - next_s
             self._lateness.append(1e3 * max(lateness, 0.0))
             deadline = next_s + period
+            self._newest_pose_s = None
             self._cycle(now, deadline, control)
             end = self._clock()
             if end > deadline:
                 self._missed += 1
-                next_s = end if end - deadline > period else deadline
-            else:
-                next_s = deadline
+            next_s = next_cycle_start(
+                deadline, end, period, self._newest_pose_s if self._align else None
+            )
             wait = next_s - self._clock()
             if wait > 0.0:
                 if stoppable:
@@ -699,11 +737,11 @@ class Station:
         # (mocap lookups for tracked ones).
         reference = self._reference(now)
         obstacles = self._mission_obstacles(now)
-        self._measure(views, obstacles)
         if control and self._dmpc is not None:
             self._control(now, deadline, views, reference, obstacles)
         else:
             self._hold_overridden(views)
+        self._measure(views, obstacles)  # after the setpoints are out: not on their path
         self._log_cycle(now, views, control, reference, obstacles)
         self._publish_snapshot(now, views, reference, obstacles)
         if now - self._last_progress >= self._progress_s:
@@ -874,6 +912,7 @@ class Station:
         self._hold_overridden(views)
         if not states:
             return
+        self._newest_pose_s = max(p.time_s for p in poses.values())
 
         def send(msg: WorkerResult) -> None:
             v = self._vehicles[msg.sender]

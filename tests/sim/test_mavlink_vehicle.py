@@ -469,6 +469,30 @@ def test_signing_accepts_only_the_right_key() -> None:
     assert vehicle.receive(frame).accepted == 1 and vehicle.receive(frame).rejected == 1
 
 
+def test_pose_streams_of_a_fleet_are_in_phase_whenever_they_were_requested() -> None:
+    a, b = _boot(ready_after_s=0.5), _boot(ready_after_s=0.5, sysid=2)
+    interval = CMD.MAV_CMD_SET_MESSAGE_INTERVAL
+    assert a.command(interval, 32.0, 25_000.0) == CMD.MAV_RESULT_ACCEPTED
+    sent: dict[int, list[int]] = {1: [], 2: []}
+
+    def step_both(seconds: float) -> None:
+        for _ in range(round(seconds / DT_S)):
+            for link in (a, b):
+                link.vehicle.step(DT_S)
+                for m in _of(link.drain(), "LOCAL_POSITION_NED"):
+                    sent[link.vehicle.sysid].append(m.time_boot_ms)
+
+    step_both(0.33)  # b asks 330 ms after a (both before ready), then again after ready
+    assert b.command(interval, 32.0, 25_000.0, target=2) == CMD.MAV_RESULT_ACCEPTED
+    step_both(0.5)
+    assert b.command(interval, 32.0, 25_000.0, target=2) == CMD.MAV_RESULT_ACCEPTED
+    step_both(1.0)
+    # Every pose leaves on a multiple of the interval of the shared clock (to the 10 ms
+    # physics step), so both vehicles' streams arrive together.
+    assert len(sent[1]) >= 30 and sent[2][-20:] == sent[1][-20:]
+    assert all(t % 25 < 10 for t in sent[1] + sent[2])
+
+
 def test_pose_off_and_garbage_faults_in_the_core() -> None:
     link = _boot(ready_after_s=0.0)
     link.vehicle.set_pose_stream(False)
