@@ -62,6 +62,7 @@ def main() -> None:
         action="store_true",
         help="the plain absolute schedule, not phase-locked to the poses",
     )
+    ap.add_argument("--no-pin", action="store_true", help="let the station's threads use every CPU")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_runtime.json"))
     args = ap.parse_args()
     mission = _mission(args.vehicles, args.minutes)
@@ -73,6 +74,7 @@ def main() -> None:
             progress=lambda line: print(line, file=sys.stderr),
             progress_interval_s=10.0,
             align_to_poses=not args.no_align,
+            pin_cpu=not args.no_pin,
         )
         s = station.fly()
     gaps = {v.vehicle_id: v.max_setpoint_gap_s for v in s.vehicles}

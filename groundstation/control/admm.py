@@ -145,6 +145,9 @@ class LocalResult:
         infeasible: Solves of P_i this step that found no solution.
         solver_ms: Time spent in the QP solver this step.
         solves: Solves of P_i this step.
+        plan_mps2: (H, m) the whole planned input sequence u_i(k..k+H-1|k), each inside
+            ū; ``input_mps2`` is its first row. What a runtime may apply, shifted
+            (33), in steps whose result comes too late.
     """
 
     input_mps2: FloatArray
@@ -152,6 +155,7 @@ class LocalResult:
     infeasible: int
     solver_ms: float
     solves: int
+    plan_mps2: FloatArray
 
 
 class LocalController:
@@ -430,9 +434,17 @@ class LocalController:
         inputs = self._warm_inputs if fallback else self._solved_inputs
         assert inputs is not None
         self._own_inputs = inputs
-        u = _saturate(inputs[0], ubar)
+        plan = np.array(inputs, dtype=float)
+        norms = np.linalg.norm(plan, axis=1)
+        over = norms > ubar
+        plan[over] *= (ubar / norms[over])[:, None]  # each row into ū, as _saturate does
         return LocalResult(
-            frozen_array(u), fallback, self._infeasible, self._solver_ms, self._solves
+            frozen_array(plan[0]),
+            fallback,
+            self._infeasible,
+            self._solver_ms,
+            self._solves,
+            frozen_array(plan),
         )
 
 

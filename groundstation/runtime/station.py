@@ -121,6 +121,8 @@ class VehicleSummary:
         action: The latched interlock action at the end (``"NONE"`` = none).
         setpoints_sent: Setpoints its bridge put on the wire.
         max_setpoint_gap_s: Longest gap in its setpoint stream while streaming.
+        late_plan_steps: Steps its controller's result came too late and it flew on
+            the shifted last plan.
     """
 
     vehicle_id: str
@@ -131,6 +133,7 @@ class VehicleSummary:
     action: str
     setpoints_sent: int
     max_setpoint_gap_s: float
+    late_plan_steps: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -242,6 +245,9 @@ class _Vehicle:
     operator_hold: bool = False  # held by the operator (not an interlock)
     last_setpoint: Setpoint | None = None
     setpoint_refused: bool = False  # the bridge refused the last setpoint
+    plan: FloatArray | None = None  # (H, m) the last planned inputs, and when
+    plan_t: float = 0.0
+    plan_inputs: int = 0  # late steps flown on the last plan
 
 
 class Station:
@@ -922,6 +928,7 @@ class Station:
             v.last_result_s = self._clock()
             v.fallback_streak = v.fallback_streak + 1 if msg.result.fallback else 0
             v.last_input = np.asarray(msg.result.input_mps2)
+            v.plan, v.plan_t = msg.result.plan_mps2, now
             pose = poses[msg.sender]
             sp = self._flock_setpoint(v, pose, v.last_input)
             self._send(v, sp, pose)
@@ -935,6 +942,25 @@ class Station:
         )
         self._compute.append(result.compute_ms)
         self._last_step = result
+        for i in result.late:
+            self._fly_last_plan(self._vehicles[i], poses[i], now)
+
+    def _fly_last_plan(self, v: _Vehicle, pose: Pose, now: float) -> None:
+        """A late worker's vehicle: the next input of its last plan, shifted (33).
+
+        Its controller's result did not come in time, so rather than keep the last
+        setpoint (a constant acceleration), the vehicle flies on along the plan it was
+        coordinated with; the controller-failure interlock still trips once no result
+        has come for ``controller_timeout_s``. Beyond the plan's horizon: nothing.
+        """
+        if v.plan is None:
+            return
+        shift = round((now - v.plan_t) / self.mission.flock.sample_time_s)
+        if not 0 < shift < len(v.plan):
+            return
+        v.plan_inputs += 1
+        v.last_input = np.asarray(v.plan[shift])
+        self._send(v, self._flock_setpoint(v, pose, v.last_input), pose)
 
     def _hold_overridden(self, views: Mapping[str, VehicleView]) -> None:
         """BRAKE: stop, then hold the stopping point against drift (wind, a push)."""
@@ -1203,6 +1229,7 @@ class Station:
                     self.supervisor.action(v.vid).name,
                     tel.setpoints_sent,
                     tel.max_setpoint_gap_s,
+                    v.plan_inputs,
                 )
             )
         return FlightSummary(

@@ -162,6 +162,37 @@ def test_a_controller_thread_that_raises_brakes_its_vehicle() -> None:
     assert _by_sysid(state, 2)["landed"]  # braked, then landed with the others
 
 
+class _Stalls(LocalController):
+    """Solves 31-35 each take 150 ms, past the step's deadline (90 ms at T_s = 0.1 s)."""
+
+    calls = 0
+
+    def solve(self):  # type: ignore[override]
+        type(self).calls += 1
+        if 30 < type(self).calls <= 35:
+            threading.Event().wait(0.15)
+        return super().solve()
+
+
+def _second_stalls(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
+    ctrls = list(default_controllers(flock, admm, n))
+    ctrls[1].__class__ = _Stalls
+    return ctrls
+
+
+def test_a_controller_late_for_a_few_steps_flies_its_vehicle_on_its_last_plan() -> None:
+    data = mission_data(flock_s=9.0)
+    _Stalls.calls = 0
+    summary, state, _ = _fly_with_fault(data, None, controllers=_second_stalls)
+    _others_flew_and_landed(summary, state)
+    faulty = _faulty(summary)
+    assert _Stalls.calls > 35  # the stall happened, and the controller came back
+    assert faulty.late_plan_steps >= 3, faulty  # flown on its shifted plan meanwhile
+    # Shorter than controller_timeout_s: no interlock, it flocked on and landed.
+    assert faulty.action == "NONE" and "controller_failure" not in _event_kinds(summary, FAULTY)
+    assert _by_sysid(state, 2)["landed"]
+
+
 def test_an_emergency_stop_of_one_vehicle_lands_it_and_the_others_fly_on() -> None:
     data = mission_data(flock_s=9.0)
     summary, state, _ = _fly_with_fault(data, lambda p, s: s.request_estop(FAULTY))

@@ -1,0 +1,150 @@
+"""The paper's experiment rig with N Crazyflies under 100 Hz mocap, timed.
+
+Run by hand:  python benchmarks/bench_experiment.py [--crazyflies 10] [--seconds 30]
+
+Starts the simulated rig (``python -m sim.experiment``: Crazyflies that cflib connects
+to over UDP, the simulated mocap stream, the obstacle body) in a child process and flies
+``examples/experiment-cf.toml`` through the Crazyflie bridge with poses from the mocap
+source, the way the paper's Vicon setup ran. With more than the mission's four
+vehicles, all start on one 0.35 m grid (r_c apart) from the first one's start. Reports
+the DMPC step, the pose-to-setpoint latency (mocap frame received → the setpoint handed
+to the bridge), missed deadlines, separations and interlock events.
+Prints a table and writes ``benchmarks/results/bench_experiment.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import platform
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+from groundstation.missions import Mission, mission_from_mapping  # noqa: E402
+from groundstation.runtime.compose import make_bridges, make_pose_source  # noqa: E402
+from groundstation.runtime.sitl import ExperimentProcess, free_udp_ports  # noqa: E402
+from groundstation.runtime.station import FlightSummary, Station  # noqa: E402
+
+SPACING_M = 0.35
+
+
+def experiment_mission(crazyflies: int, seconds: float) -> Mission:
+    """``examples/experiment-cf.toml`` with ``crazyflies`` vehicles on free ports."""
+    data: dict[str, Any] = tomllib.loads((ROOT / "examples" / "experiment-cf.toml").read_text())
+    vehicles = data["vehicles"]
+    if crazyflies > len(vehicles):  # all on one grid, r_c apart, from the first's start
+        x0, y0 = vehicles[0]["start_m"]
+        cols = math.ceil(crazyflies**0.5)
+        while len(vehicles) < crazyflies:
+            vehicles.append(copy.deepcopy(vehicles[0]))
+        for i, v in enumerate(vehicles):
+            v["id"] = f"cf{i + 1}"
+            v["start_m"] = [x0 + SPACING_M * (i % cols), y0 + SPACING_M * (i // cols)]
+    del vehicles[crazyflies:]
+    base = free_udp_ports(crazyflies + 1)
+    for i, v in enumerate(vehicles):
+        v["address"] = f"udp://127.0.0.1:{base + i}"
+    data["mocap"]["address"] = f"127.0.0.1:{base + crazyflies}"
+    for step in data["sequence"]:
+        if step["action"] == "flock":
+            step["duration_s"] = seconds
+    return mission_from_mapping(data, "<bench_experiment>")
+
+
+def fly(mission: Mission, *, pin_cpu: bool = True) -> FlightSummary:
+    with ExperimentProcess(mission) as rig:
+        bridges = make_bridges(mission)
+        poses = make_pose_source(mission, bridges)
+        assert poses is not None
+        poses.start()
+        station = Station(
+            mission,
+            bridges,
+            poses=poses,
+            progress=lambda line: print(line, file=sys.stderr),
+            progress_interval_s=5.0,
+            pin_cpu=pin_cpu,
+        )
+        out: list[FlightSummary] = []
+        flight = threading.Thread(target=lambda: out.append(station.fly()), daemon=True)
+        try:
+            flight.start()
+            for _ in range(1200):  # bounded: 120 s to reach the flock step
+                if station.phases["flock"].wait(0.1) or not flight.is_alive():
+                    break
+            if station.phases["flock"].is_set():
+                rig.command("obstacle-go")  # x_o(0) when the flock starts, as in Sec. VII
+            flight.join()
+        finally:
+            station.stop_requested.set()
+            flight.join(60.0)
+            poses.close()
+    if not out:
+        raise SystemExit("the flight did not end")
+    return out[0]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--crazyflies", type=int, default=10)
+    ap.add_argument("--seconds", type=float, default=30.0, help="flocking time")
+    ap.add_argument(
+        "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_experiment.json"
+    )
+    args = ap.parse_args()
+    mission = experiment_mission(args.crazyflies, args.seconds)
+    start = time.time()
+    s = fly(mission, pin_cpu=not args.no_pin)
+    result = {
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+        },
+        "crazyflies": args.crazyflies,
+        "mocap_rate_hz": mission.mocap.rate_hz if mission.mocap else None,
+        "completed": s.completed,
+        "flock_s": s.flock_s,
+        "cycles": s.cycles,
+        "missed_deadlines": s.missed_deadlines,
+        "lateness_ms": dict(zip(("p50", "p99", "max"), s.lateness_ms, strict=True)),
+        "dmpc_step_ms": dict(zip(("p50", "p99", "max"), s.compute_ms, strict=True)),
+        "pose_to_setpoint_ms": dict(zip(("p50", "p99", "max"), s.latency_ms, strict=True)),
+        "min_separation_m": s.min_separation_m,
+        "min_obstacle_distance_m": s.min_obstacle_distance_m,
+        "separation_violations": s.separation_violations,
+        "interlock_events": [f"{e.kind} {e.vehicle_id}: {e.detail}" for e in s.events],
+        "wall_s": time.time() - start,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    rows = [
+        ("Crazyflies", f"{args.crazyflies} (mocap {result['mocap_rate_hz']:g} Hz)"),
+        ("flocking", f"{s.flock_s:.0f} s, {s.cycles} cycles, completed {s.completed}"),
+        ("missed deadlines", f"{s.missed_deadlines}"),
+        ("DMPC step p50 / p99 / max", "{:.1f} / {:.1f} / {:.1f} ms".format(*s.compute_ms)),
+        ("pose→setpoint p50 / p99", "{:.1f} / {:.1f} ms".format(*s.latency_ms[:2])),
+        ("min separation", f"{s.min_separation_m:.3f} m ({s.separation_violations} violations)"),
+        ("min obstacle distance", f"{s.min_obstacle_distance_m:.3f} m"),
+        ("interlock events", f"{len(s.events)}"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    for name, value in rows:
+        print(f"{name:<{width}}  {value}")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
