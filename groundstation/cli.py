@@ -259,7 +259,8 @@ def flight_table(summary: FlightSummary) -> Table:
         + ("completed" if summary.completed else f"ended early ({summary.reason})")
     )
     table.add_column("vehicle")
-    for col in ("status", "took off", "landed", "armed", "interlock", "setpoints", "max gap [ms]"):
+    columns = ("status", "took off", "landed", "armed", "interlock", "setpoints", "max gap [ms]")
+    for col in (*columns, "late steps"):
         table.add_column(escape(col), justify="right")
     for v in summary.vehicles:
         table.add_row(
@@ -271,6 +272,7 @@ def flight_table(summary: FlightSummary) -> Table:
             v.action,
             str(v.setpoints_sent),
             f"{1e3 * v.max_setpoint_gap_s:.0f}",
+            str(v.late_plan_steps),
         )
     p50, p99, mx = summary.lateness_ms
     c50, c99, _ = summary.compute_ms
