@@ -1096,6 +1096,11 @@ class Station:
             solver_ms=float(step.solver_ms) if step else 0.0,
             fallbacks=int(sum(step.fallback.values())) if step else 0,
             infeasible=int(step.infeasible) if step else 0,
+            mean_vehicle_iterations=(
+                float(np.mean(list(step.vehicle_iterations.values())))
+                if step and step.vehicle_iterations
+                else 1.0
+            ),
         )
         mask = np.array([bool(step and step.fallback.get(v.index, False)) for v in self._vehicles])
         record = StepRecord(
