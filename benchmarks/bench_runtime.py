@@ -57,6 +57,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--vehicles", type=int, default=10)
     ap.add_argument("--minutes", type=float, default=5.0)
+    ap.add_argument(
+        "--no-align",
+        action="store_true",
+        help="the plain absolute schedule, not phase-locked to the poses",
+    )
+    ap.add_argument("--no-pin", action="store_true", help="let the station's threads use every CPU")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_runtime.json"))
     args = ap.parse_args()
     mission = _mission(args.vehicles, args.minutes)
@@ -67,6 +73,8 @@ def main() -> None:
             make_bridges(mission),
             progress=lambda line: print(line, file=sys.stderr),
             progress_interval_s=10.0,
+            align_to_poses=not args.no_align,
+            pin_cpu=not args.no_pin,
         )
         s = station.fly()
     gaps = {v.vehicle_id: v.max_setpoint_gap_s for v in s.vehicles}
