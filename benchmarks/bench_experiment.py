@@ -100,6 +100,9 @@ def main() -> None:
     ap.add_argument("--crazyflies", type=int, default=10)
     ap.add_argument("--seconds", type=float, default=30.0, help="flocking time")
     ap.add_argument(
+        "--no-pin", action="store_true", help="let the station's threads use every CPU"
+    )
+    ap.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_experiment.json"
     )
     args = ap.parse_args()

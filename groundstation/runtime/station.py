@@ -192,9 +192,11 @@ def next_cycle_start(
 ) -> float:
     """When the next cycle starts: the absolute schedule, phase-locked to the poses.
 
-    Without poses the next cycle starts at this one's deadline (t0 + k T_s), or at its
-    end if it overran by more than a period (dropping the lost time instead of running
-    a burst of late cycles). With ``newest_pose_s``, the arrival of the newest pose the
+    Without poses the next cycle starts at this one's deadline (t0 + k T_s). After an
+    overrun it starts at once, and the lost time is dropped: catching up on the old
+    schedule would give the next step less than a period, so a controller that once ran
+    long would run late again with ever less time, until the whole flock is late. With
+    ``newest_pose_s``, the arrival of the newest pose the
     cycle used, the next cycle starts :data:`POSE_GUARD_S` after the arrival one period
     later, if that lies within half a period of the deadline and after the cycle's end:
     pose streams repeat with the control period (a 100 Hz mocap, a 30 Hz LOCAL_POSITION_NED
@@ -203,8 +205,8 @@ def next_cycle_start(
     that does not repeat with the period only moves the phase around; any phase is as
     good as the plain schedule's.
     """
-    if end_s > deadline_s:  # overran: no phase to keep
-        return end_s if end_s - deadline_s > period_s else deadline_s
+    if end_s > deadline_s:  # overran: a full period for the next one, from now
+        return end_s
     if newest_pose_s is not None:
         start = newest_pose_s + period_s + POSE_GUARD_S
         if abs(start - deadline_s) <= 0.5 * period_s and start > end_s:

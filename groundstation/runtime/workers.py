@@ -14,7 +14,10 @@ of its neighbours name it, and they take its last messages as final.
 
 Every wait has the step's deadline: a worker that is late or dead delays nobody past
 it. Its neighbours carry on with the plans they have; its own vehicle gets no result
-this step (the station's safety layer decides what it does).
+this step (the station flies it on its last plan, and its safety layer decides what
+happens if that goes on). A worker that falls behind skips the steps whose deadline has
+passed instead of computing them, so a stall cannot snowball into a flock that stays
+behind.
 """
 
 from __future__ import annotations
@@ -155,6 +158,8 @@ class ControllerWorker:
         self._coordinator = coordinator
         self._cap = max_iterations
         self._clock = clock
+        self.skipped = 0
+        """Steps skipped because their deadline had passed when the worker got to them."""
         self._thread = threading.Thread(
             target=self._run, name=f"controller-{self.vehicle}", daemon=True
         )
@@ -191,6 +196,13 @@ class ControllerWorker:
                 if getattr(m, "k", None) == msg.k:
                     self._box.put(m)
             early = [m for m in early if getattr(m, "k", -1) > msg.k]
+            if msg.deadline_s <= self._clock():
+                # The worker fell behind (a stall, a starved CPU) and the coordinator has
+                # given up on this step: computing it would only keep the worker behind
+                # and, with its neighbours doing the same, the whole flock behind. Skip
+                # to the newest command.
+                self.skipped += 1
+                continue
             try:
                 result, iterations = self._step(msg)
                 error = None
@@ -391,6 +403,11 @@ class ThreadedDmpc:
         for w in self._workers:
             w.start()
         self._k = 0
+
+    @property
+    def skipped(self) -> dict[int, int]:
+        """Vehicle → steps its worker skipped because their deadline had passed."""
+        return {w.vehicle: w.skipped for w in self._workers}
 
     def close(self) -> None:
         """End every worker thread."""

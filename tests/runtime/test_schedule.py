@@ -11,8 +11,10 @@ T = 0.1
 
 def test_without_poses_the_schedule_is_absolute() -> None:
     assert next_cycle_start(1.0, 0.93, T) == 1.0
-    assert next_cycle_start(1.0, 1.05, T) == 1.0  # late by less than a period: catch up
-    assert next_cycle_start(1.0, 1.25, T) == 1.25  # far behind: drop the lost time
+    # Overran: start at once with a full period, rather than catch up on the schedule
+    # with less (which would make the next step late too).
+    assert next_cycle_start(1.0, 1.05, T) == 1.05
+    assert next_cycle_start(1.0, 1.25, T) == 1.25
 
 
 def test_the_next_cycle_starts_just_after_the_next_poses_arrive() -> None:
@@ -40,4 +42,4 @@ def test_cycles_that_follow_the_schedule_lock_onto_a_periodic_stream() -> None:
 def test_no_phase_shift_beyond_half_a_period_or_into_the_cycle() -> None:
     assert next_cycle_start(1.0, 0.93, T, newest_pose_s=0.5) == 1.0  # stale poses
     assert next_cycle_start(1.0, 0.99, T, newest_pose_s=0.85) == 1.0  # before the end
-    assert next_cycle_start(1.0, 1.02, T, newest_pose_s=0.9) == 1.0  # overran: no lock
+    assert next_cycle_start(1.0, 1.02, T, newest_pose_s=0.9) == 1.02  # overran: no lock

@@ -147,3 +147,50 @@ def test_near_the_deadline_admm_stops_early_and_every_vehicle_still_gets_its_inp
         assert time.monotonic() - start <= 0.25 + 0.05
     finally:
         threaded.close()
+
+
+class _StallsOnce(LocalController):
+    """Its second step's solve takes 0.35 s (three and a half control periods)."""
+
+    steps = 0
+
+    def begin_step(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        type(self).steps += 1
+        return super().begin_step(*args, **kwargs)
+
+    def solve(self):  # type: ignore[override]
+        if type(self).steps == 2:
+            time.sleep(0.35)
+            type(self).steps += 100  # once
+        return super().solve()
+
+
+def _third_stalls_once(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
+    ctrls = list(default_controllers(flock, admm, n))
+    ctrls[2].__class__ = _StallsOnce
+    return ctrls
+
+
+def test_a_worker_that_fell_behind_skips_the_steps_that_are_over(paper) -> None:
+    n = paper.initial_state.n
+    _StallsOnce.steps = 0
+    threaded = ThreadedDmpc(paper.flock, paper.admm, n, controllers=_third_stalls_once)
+    try:
+        x = paper.initial_state.stacked()
+        states = {i: x[i] for i in range(n)}
+        late = []
+        for _ in range(5):  # 0.1 s steps, as the station runs them; the stall is in the 2nd
+            res = threaded.step(
+                states, paper.reference, paper.obstacles, deadline_s=time.monotonic() + 0.1
+            )
+            late.append(2 in res.late)
+        assert late[1]  # the stalled step
+        # When it woke, the steps whose deadline had passed were skipped, not computed:
+        assert threaded.skipped[2] >= 2 and sum(threaded.skipped.values()) == threaded.skipped[2]
+        res = threaded.step(
+            states, paper.reference, paper.obstacles, deadline_s=time.monotonic() + 2.0
+        )
+        assert not res.late and set(res.inputs) == set(range(n))  # caught up at once
+        assert _StallsOnce.steps - 100 == 6 - threaded.skipped[2]
+    finally:
+        threaded.close()
