@@ -16,10 +16,8 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import math
 import os
-import platform
 import sys
 import threading
 import time
@@ -30,6 +28,8 @@ from typing import Any
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 ROOT = Path(__file__).resolve().parents[1]
+
+from _flight import flight_figures, machine, report, timing_rows  # noqa: E402
 
 from groundstation.missions import Mission, mission_from_mapping  # noqa: E402
 from groundstation.runtime.compose import make_bridges, make_pose_source  # noqa: E402
@@ -99,9 +99,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--crazyflies", type=int, default=10)
     ap.add_argument("--seconds", type=float, default=30.0, help="flocking time")
-    ap.add_argument(
-        "--no-pin", action="store_true", help="let the station's threads use every CPU"
-    )
+    ap.add_argument("--no-pin", action="store_true", help="let the station's threads use every CPU")
     ap.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_experiment.json"
     )
@@ -110,43 +108,22 @@ def main() -> None:
     start = time.time()
     s = fly(mission, pin_cpu=not args.no_pin)
     result = {
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-        },
+        "machine": machine(),
         "crazyflies": args.crazyflies,
         "mocap_rate_hz": mission.mocap.rate_hz if mission.mocap else None,
-        "completed": s.completed,
-        "flock_s": s.flock_s,
-        "cycles": s.cycles,
-        "missed_deadlines": s.missed_deadlines,
-        "lateness_ms": dict(zip(("p50", "p99", "max"), s.lateness_ms, strict=True)),
-        "dmpc_step_ms": dict(zip(("p50", "p99", "max"), s.compute_ms, strict=True)),
-        "pose_to_setpoint_ms": dict(zip(("p50", "p99", "max"), s.latency_ms, strict=True)),
-        "min_separation_m": s.min_separation_m,
+        **flight_figures(s),
         "min_obstacle_distance_m": s.min_obstacle_distance_m,
-        "separation_violations": s.separation_violations,
-        "interlock_events": [f"{e.kind} {e.vehicle_id}: {e.detail}" for e in s.events],
         "wall_s": time.time() - start,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
     rows = [
         ("Crazyflies", f"{args.crazyflies} (mocap {result['mocap_rate_hz']:g} Hz)"),
         ("flocking", f"{s.flock_s:.0f} s, {s.cycles} cycles, completed {s.completed}"),
-        ("missed deadlines", f"{s.missed_deadlines}"),
-        ("DMPC step p50 / p99 / max", "{:.1f} / {:.1f} / {:.1f} ms".format(*s.compute_ms)),
-        ("pose→setpoint p50 / p99", "{:.1f} / {:.1f} ms".format(*s.latency_ms[:2])),
+        *timing_rows(s),
         ("min separation", f"{s.min_separation_m:.3f} m ({s.separation_violations} violations)"),
         ("min obstacle distance", f"{s.min_obstacle_distance_m:.3f} m"),
         ("interlock events", f"{len(s.events)}"),
     ]
-    width = max(len(r[0]) for r in rows)
-    for name, value in rows:
-        print(f"{name:<{width}}  {value}")
-    print(f"wrote {args.out}")
+    report(result, rows, args.out)
 
 
 if __name__ == "__main__":

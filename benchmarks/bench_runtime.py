@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
-import platform
 import sys
 import time
 import tomllib
@@ -25,6 +23,8 @@ from importlib import resources
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from _flight import flight_figures, machine, report, timing_rows
 
 from groundstation.missions import mission_from_mapping
 from groundstation.runtime.compose import make_bridges
@@ -79,45 +79,23 @@ def main() -> None:
         s = station.fly()
     gaps = {v.vehicle_id: v.max_setpoint_gap_s for v in s.vehicles}
     result = {
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-        },
+        "machine": machine(),
         "vehicles": args.vehicles,
         "control_period_s": mission.flock.sample_time_s,
-        "flock_s": s.flock_s,
-        "completed": s.completed,
-        "cycles": s.cycles,
-        "missed_deadlines": s.missed_deadlines,
-        "lateness_ms": dict(zip(("p50", "p99", "max"), s.lateness_ms, strict=True)),
-        "dmpc_step_ms": dict(zip(("p50", "p99", "max"), s.compute_ms, strict=True)),
-        "pose_to_setpoint_ms": dict(zip(("p50", "p99", "max"), s.latency_ms, strict=True)),
+        **flight_figures(s),
         "max_setpoint_gap_s": max(gaps.values()),
         "setpoint_gap_s": gaps,
-        "min_separation_m": s.min_separation_m,
-        "separation_violations": s.separation_violations,
-        "interlock_events": [f"{e.kind} {e.vehicle_id}: {e.detail}" for e in s.events],
         "wall_s": time.time() - start,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
     rows = [
         ("vehicles", f"{args.vehicles}"),
         ("flocking", f"{s.flock_s:.0f} s, {s.cycles} cycles"),
-        ("missed deadlines", f"{s.missed_deadlines}"),
-        ("lateness p50 / p99 / max", "{:.1f} / {:.1f} / {:.1f} ms".format(*s.lateness_ms)),
-        ("DMPC step p50 / p99 / max", "{:.1f} / {:.1f} / {:.1f} ms".format(*s.compute_ms)),
-        ("pose→setpoint p50 / p99", "{:.1f} / {:.1f} ms".format(*s.latency_ms[:2])),
+        *timing_rows(s),
         ("longest setpoint gap", f"{1e3 * max(gaps.values()):.0f} ms"),
         ("min separation", f"{s.min_separation_m:.2f} m ({s.separation_violations} violations)"),
         ("interlock events", f"{len(s.events)}"),
     ]
-    width = max(len(r[0]) for r in rows)
-    for name, value in rows:
-        print(f"{name:<{width}}  {value}")
-    print(f"wrote {args.out}")
+    report(result, rows, args.out)
 
 
 if __name__ == "__main__":

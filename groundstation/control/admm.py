@@ -429,10 +429,7 @@ class LocalController:
         inputs = self._warm_inputs if fallback else self._solved_inputs
         assert inputs is not None
         self._own_inputs = inputs
-        plan = np.array(inputs, dtype=float)
-        norms = np.linalg.norm(plan, axis=1)
-        over = norms > ubar
-        plan[over] *= (ubar / norms[over])[:, None]  # each row into ū, as _saturate does
+        plan = _saturate_rows(np.array(inputs, dtype=float), ubar)
         return LocalResult(
             frozen_array(plan[0]),
             fallback,
@@ -510,6 +507,14 @@ def _saturate(u: np.ndarray, limit: float) -> np.ndarray:
     """Scale ``u`` into the ball of radius ``limit`` (keeps the direction)."""
     norm = float(np.linalg.norm(u))
     return u if norm <= limit else u * (limit / norm)
+
+
+def _saturate_rows(rows: np.ndarray, limit: float) -> np.ndarray:
+    """:func:`_saturate` for each row of ``rows`` (in place), in one pass."""
+    norms = np.linalg.norm(rows, axis=1)
+    over = norms > limit
+    rows[over] *= (limit / norms[over])[:, None]
+    return rows
 
 
 __all__ = [

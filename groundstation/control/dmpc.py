@@ -127,6 +127,7 @@ class DmpcController:
         # (AdmmParams.stop); a vehicle that stops solves no more and its neighbours take
         # its last messages as final.
         iterating = list(range(n))
+        neighbourhoods = dict(enumerate(neighbours))
         last: dict[int, float] = {}
         iterations = 0
         for iterations in range(1, self.admm.max_iterations + 1):  # noqa: B007
@@ -143,13 +144,14 @@ class DmpcController:
                 zs = [m for m in inboxes[i] if isinstance(m, ConsensusMessage)]
                 last[i] = self.controllers[i].update(zs)
             stopped = stopping_vehicles(
-                self.admm.stop, self.admm.epsilon, iterating, last, dict(enumerate(neighbours))
+                self.admm.stop, self.admm.epsilon, iterating, last, neighbourhoods
             )
             iterating = [i for i in iterating if i not in stopped]
             if not iterating:
                 break
-            for i in iterating:
-                self.controllers[i].neighbours_stopped(sorted(stopped))
+            if stopped:
+                for i in iterating:
+                    self.controllers[i].neighbours_stopped(sorted(stopped))
         residual = max(last.values())
         self.last_residuals = [last[i] for i in range(n)]
         vehicle_iterations = [ctrl.iteration for ctrl in self.controllers]

@@ -195,15 +195,15 @@ def next_cycle_start(
     Without poses the next cycle starts at this one's deadline (t0 + k T_s). After an
     overrun it starts at once, and the lost time is dropped: catching up on the old
     schedule would give the next step less than a period, so a controller that once ran
-    long would run late again with ever less time, until the whole flock is late. With
-    ``newest_pose_s``, the arrival of the newest pose the
-    cycle used, the next cycle starts :data:`POSE_GUARD_S` after the arrival one period
-    later, if that lies within half a period of the deadline and after the cycle's end:
-    pose streams repeat with the control period (a 100 Hz mocap, a 30 Hz LOCAL_POSITION_NED
-    at a 10 Hz cycle), so the cycle then starts on fresh poses instead of ones up to a
-    stream period old, which is most of the pose-to-setpoint latency otherwise. A stream
-    that does not repeat with the period only moves the phase around; any phase is as
-    good as the plain schedule's.
+    long would run late again with ever less time, until the whole flock is late.
+
+    With ``newest_pose_s``, the arrival of the newest pose the cycle used, the next cycle
+    starts :data:`POSE_GUARD_S` after the arrival one period later, if that lies within
+    half a period of the deadline and after the cycle's end: pose streams repeat with the
+    control period (a 100 Hz mocap, a 30 Hz LOCAL_POSITION_NED at a 10 Hz cycle), so the
+    cycle then starts on fresh poses instead of ones up to a stream period old, which is
+    most of the pose-to-setpoint latency otherwise. A stream that does not repeat with the
+    period only moves the phase around; any phase is as good as the plain schedule's.
     """
     if end_s > deadline_s:  # overran: a full period for the next one, from now
         return end_s
@@ -249,7 +249,7 @@ class _Vehicle:
     setpoint_refused: bool = False  # the bridge refused the last setpoint
     plan: FloatArray | None = None  # (H, m) the last planned inputs, and when
     plan_t: float = 0.0
-    plan_inputs: int = 0  # late steps flown on the last plan
+    late_plan_steps: int = 0  # late steps flown on the last plan
 
 
 class Station:
@@ -960,7 +960,7 @@ class Station:
         shift = round((now - v.plan_t) / self.mission.flock.sample_time_s)
         if not 0 < shift < len(v.plan):
             return
-        v.plan_inputs += 1
+        v.late_plan_steps += 1
         v.last_input = np.asarray(v.plan[shift])
         self._send(v, self._flock_setpoint(v, pose, v.last_input), pose)
 
@@ -1098,11 +1098,6 @@ class Station:
             solver_ms=float(step.solver_ms) if step else 0.0,
             fallbacks=int(sum(step.fallback.values())) if step else 0,
             infeasible=int(step.infeasible) if step else 0,
-            mean_vehicle_iterations=(
-                float(np.mean(list(step.vehicle_iterations.values())))
-                if step and step.vehicle_iterations
-                else 1.0
-            ),
         )
         mask = np.array([bool(step and step.fallback.get(v.index, False)) for v in self._vehicles])
         record = StepRecord(
@@ -1236,7 +1231,7 @@ class Station:
                     self.supervisor.action(v.vid).name,
                     tel.setpoints_sent,
                     tel.max_setpoint_gap_s,
-                    v.plan_inputs,
+                    v.late_plan_steps,
                 )
             )
         return FlightSummary(

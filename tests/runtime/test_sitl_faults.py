@@ -146,16 +146,21 @@ class _RaisesAfter(LocalController):
         return super().solve()
 
 
-def _second_raises(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
-    ctrls = list(default_controllers(flock, admm, n))
-    ctrls[1].__class__ = _RaisesAfter  # vehicle index 1 is v2
-    return ctrls
+def _second_is(cls: type[LocalController]) -> Callable[..., Sequence[LocalController]]:
+    """A controller factory whose controller of v2 (vehicle index 1) is a ``cls``."""
+
+    def controllers(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
+        ctrls = list(default_controllers(flock, admm, n))
+        ctrls[1].__class__ = cls
+        return ctrls
+
+    return controllers
 
 
 def test_a_controller_thread_that_raises_brakes_its_vehicle() -> None:
     data = mission_data(flock_s=9.0)
     _RaisesAfter.calls = 0
-    summary, state, _ = _fly_with_fault(data, None, controllers=_second_raises)
+    summary, state, _ = _fly_with_fault(data, None, controllers=_second_is(_RaisesAfter))
     _others_flew_and_landed(summary, state)
     assert "controller_failure" in _event_kinds(summary, FAULTY)
     assert _faulty(summary).action == Action.BRAKE.name
@@ -174,16 +179,10 @@ class _Stalls(LocalController):
         return super().solve()
 
 
-def _second_stalls(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
-    ctrls = list(default_controllers(flock, admm, n))
-    ctrls[1].__class__ = _Stalls
-    return ctrls
-
-
 def test_a_controller_late_for_a_few_steps_flies_its_vehicle_on_its_last_plan() -> None:
     data = mission_data(flock_s=9.0)
     _Stalls.calls = 0
-    summary, state, _ = _fly_with_fault(data, None, controllers=_second_stalls)
+    summary, state, _ = _fly_with_fault(data, None, controllers=_second_is(_Stalls))
     _others_flew_and_landed(summary, state)
     faulty = _faulty(summary)
     assert _Stalls.calls > 35  # the stall happened, and the controller came back
