@@ -103,3 +103,25 @@ def test_scenarios_lists_the_builtins(capsys: pytest.CaptureFixture[str]) -> Non
     out = capsys.readouterr().out
     for name in ("paper", "paper-3d", "experiment"):
         assert name in out
+
+
+def test_the_flight_table_shows_each_vehicles_late_steps_on_its_plan() -> None:
+    from rich.console import Console
+
+    from groundstation.cli import flight_table
+    from groundstation.runtime.station import FlightSummary, VehicleSummary
+
+    vehicles = tuple(
+        VehicleSummary(vid, "landed", True, True, False, "NONE", 600, 0.08, late)
+        for vid, late in (("v1", 0), ("v2", 7))
+    )
+    summary = FlightSummary(
+        "sitl-2", True, "", 30.0, 20.0, 200, 0, (0.2, 1.0, 2.0), (20.0, 40.0, 50.0),
+        (30.0, 60.0, 70.0), 1.5, 1.4, 0, float("inf"), vehicles, (), "", None,
+    )  # fmt: skip
+    console = Console(record=True, width=200)
+    console.print(flight_table(summary))
+    text = console.export_text()
+    assert "late steps" in text
+    rows = {line.split()[1]: line.split() for line in text.splitlines() if "landed" in line}
+    assert rows["v1"][-2] == "0" and rows["v2"][-2] == "7"  # the last column, before │
