@@ -339,6 +339,16 @@ def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
     reference = _reference(p, root.get("reference", {}))
     obstacles, tracked = _obstacles(p, root.get("obstacles", []), flock)
     interlocks = _interlocks(p, root.get("interlocks", {}))
+    # A late controller's vehicle flies on along its last plan until the interlock
+    # trips. Only the plan's first half is worth flying: its tail is the terminal law
+    # (7f) steering every vehicle to the same reference, which brings vehicles together.
+    plan_s = 0.5 * flock.horizon * flock.sample_time_s
+    if interlocks.controller_timeout_s > plan_s + 1e-9:
+        raise p.fail(
+            "interlocks.controller_timeout_s",
+            f"{interlocks.controller_timeout_s:g} s is longer than half the plan a late "
+            f"controller's vehicle flies meanwhile (H T_s / 2 = {plan_s:g} s)",
+        )
     vehicles = _vehicle_specs(p, root.get("vehicles"), flock)
     fence = _fence(p, root["geofence"]) if "geofence" in root else None
     sequence = _sequence(p, root.get("sequence"))

@@ -91,6 +91,14 @@ def test_wrong_types_and_impossible_values_are_refused() -> None:
     _refused(data, "flock.dim", "2")
 
 
+def test_a_controller_timeout_longer_than_half_the_plan_is_refused() -> None:
+    data = _example()  # H = 10, T_s = 0.1 s: a late vehicle may fly 0.5 s of its plan
+    data["interlocks"]["controller_timeout_s"] = 0.5
+    mission_from_mapping(data, "mission.toml")
+    data["interlocks"]["controller_timeout_s"] = 0.8
+    _refused(data, "interlocks.controller_timeout_s", "half the plan")
+
+
 def test_the_sequence_must_make_sense() -> None:
     data = _example()
     data["sequence"] = [{"action": "connect"}, {"action": "takeoff", "altitude_m": 2.0}]

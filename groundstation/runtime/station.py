@@ -73,6 +73,7 @@ from groundstation.safety.monitors import (
     SafetySupervisor,
     VehicleView,
 )
+from groundstation.safety.stop import StopProfile
 
 TOPIC_VEHICLES = "/station/vehicles"
 CLAMP_REPORT_EXCESS = 0.01
@@ -243,7 +244,7 @@ class _Vehicle:
     fallback_streak: int = 0
     last_input: FloatArray = field(default_factory=lambda: np.zeros(2))
     last_pose: Pose | None = None
-    hold_enu_m: FloatArray | None = None  # where a braking vehicle holds (xy)
+    stop: StopProfile | None = None  # the stop a braking vehicle flies, then holds the end of
     operator_hold: bool = False  # held by the operator (not an interlock)
     last_setpoint: Setpoint | None = None
     setpoint_refused: bool = False  # the bridge refused the last setpoint
@@ -444,7 +445,7 @@ class Station:
         self._paused = paused
         for v in self._vehicles:
             if v.status == Status.FLOCKING:
-                v.hold_enu_m = None  # a fresh stopping point on pause, none on resume
+                v.stop = None  # a fresh stop on pause, none on resume
         self._mission_event("pause" if paused else "resume")
 
     def _hold_one(self, vehicle_id: str) -> None:
@@ -452,7 +453,7 @@ class Station:
         if v.status in (Status.FLOCKING, Status.TAKING_OFF):
             v.status = Status.OVERRIDDEN
             v.operator_hold = True
-            v.hold_enu_m = None
+            v.stop = None
             self._mission_event(f"operator hold {vehicle_id}")
 
     def _land_some(self, vehicle_id: str | None) -> None:
@@ -912,10 +913,7 @@ class Station:
             elif self._airborne(v) and v.last_pose is not None:
                 # Not under flock control but in the air: an obstacle for the others.
                 # Braking or lost: it ends (and is held) at its stopping point.
-                if v.hold_enu_m is not None:
-                    here = v.hold_enu_m
-                else:
-                    here = self._stopping_point(v.last_pose)
+                here = v.stop.end_m if v.stop is not None else self._stopping_point(v.last_pose)
                 obstacles.append(Obstacle(here, np.zeros(2), flock.r_sep_m))
         self._hold_overridden(views)
         if not states:
@@ -953,7 +951,7 @@ class Station:
         Its controller's result did not come in time, so rather than keep the last
         setpoint (a constant acceleration), the vehicle flies on along the plan it was
         coordinated with; the controller-failure interlock still trips once no result
-        has come for ``controller_timeout_s``. Beyond the plan's horizon: nothing.
+        has come for ``controller_timeout_s`` (at most half the plan: mission validation).
         """
         if v.plan is None:
             return
@@ -965,7 +963,13 @@ class Station:
         self._send(v, self._flock_setpoint(v, pose, v.last_input), pose)
 
     def _hold_overridden(self, views: Mapping[str, VehicleView]) -> None:
-        """BRAKE: stop, then hold the stopping point against drift (wind, a push)."""
+        """BRAKE (and pause, and an operator hold): stop, then hold where the stop ends.
+
+        The stop is :class:`~groundstation.safety.stop.StopProfile`'s: the same duration
+        v̄/ū for every vehicle, so vehicles that brake together (a pause, a flock whose
+        controllers all failed) keep their formation while they stop.
+        """
+        now = self._clock()
         for v in self._vehicles:
             braking = v.status == Status.OVERRIDDEN and (
                 v.operator_hold or self.supervisor.action(v.vid) == Action.BRAKE
@@ -975,21 +979,34 @@ class Station:
                 pose = views[v.vid].telemetry.pose
                 if pose is None:
                     continue
-                if v.hold_enu_m is None:
-                    v.hold_enu_m = self._stopping_point(pose)
-                self._send(v, self._hold_setpoint(pose, v.hold_enu_m), None)
+                if v.stop is None:
+                    flock = self.mission.flock
+                    v.stop = StopProfile.begin(
+                        now,
+                        pose.position_enu_m[:2],
+                        pose.velocity_enu_mps[:2],
+                        flock.max_speed_mps,
+                        flock.max_accel_mps2,
+                    )
+                self._send(v, self._stop_setpoint(pose, v.stop, now), None)
 
     def _stopping_point(self, pose: Pose) -> FloatArray:
-        """Where braking at ū from the measured velocity ends (xy)."""
+        """Where braking at ū from the measured velocity ends (xy): the guess for a
+        vehicle that stops on its own (a lost link: its autopilot's failsafe)."""
         vel = pose.velocity_enu_mps[:2]
         return pose.position_enu_m[:2] + vel * (
             float(np.linalg.norm(vel)) / (2.0 * self.mission.flock.max_accel_mps2)
         )
 
-    def _hold_setpoint(self, pose: Pose, hold_enu_m: FloatArray) -> Setpoint:
-        vxy = self.mission.settings.altitude_gain * (hold_enu_m - pose.position_enu_m[:2])
+    def _stop_setpoint(self, pose: Pose, stop: StopProfile, now: float) -> Setpoint:
+        """The stop's velocity and deceleration, with feedback onto its position."""
+        position, velocity, accel = stop.at(now)
+        gain = self.mission.settings.altitude_gain
+        vxy = velocity + gain * (position - pose.position_enu_m[:2])
         vel = np.array([vxy[0], vxy[1], self._vertical_velocity(pose)])
-        return Setpoint(SetpointKind.VELOCITY, vel, np.zeros(3))
+        if not accel.any():  # stopped: hold the end point against drift (wind, a push)
+            return Setpoint(SetpointKind.VELOCITY, vel, np.zeros(3))
+        return Setpoint(SetpointKind.VELOCITY_ACCEL, vel, np.array([accel[0], accel[1], 0.0]))
 
     def _vertical_velocity(self, pose: Pose) -> float:
         err = self.mission.takeoff_altitude_m - float(pose.position_enu_m[2])

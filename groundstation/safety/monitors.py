@@ -9,7 +9,7 @@ snapshot of every vehicle, passes every outgoing setpoint through
 ``NONE``   fly normally under flock control.
 ``HOLD``   leave the flock's motion and hover where it is, gently; wait for the
            operator (who may land it). The others treat it as a static obstacle.
-``BRAKE``  stop now: decelerate at the full acceleration bound to a hover and stay.
+``BRAKE``  stop now, in v̄/ū like every braking vehicle (:mod:`.stop`), and hover.
 ``LAND``   land in place (the autopilot's LAND mode).
 ``KILL``   stop the motors, in flight too.
 =========  ==================================================================

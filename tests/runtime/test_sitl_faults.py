@@ -168,13 +168,13 @@ def test_a_controller_thread_that_raises_brakes_its_vehicle() -> None:
 
 
 class _Stalls(LocalController):
-    """Solves 31-35 each take 150 ms, past the step's deadline (90 ms at T_s = 0.1 s)."""
+    """Solves 31-32 each take 150 ms, past the step's deadline (90 ms at T_s = 0.1 s)."""
 
     calls = 0
 
     def solve(self):  # type: ignore[override]
         type(self).calls += 1
-        if 30 < type(self).calls <= 35:
+        if 30 < type(self).calls <= 32:
             threading.Event().wait(0.15)
         return super().solve()
 
@@ -185,11 +185,78 @@ def test_a_controller_late_for_a_few_steps_flies_its_vehicle_on_its_last_plan() 
     summary, state, _ = _fly_with_fault(data, None, controllers=_second_is(_Stalls))
     _others_flew_and_landed(summary, state)
     faulty = _faulty(summary)
-    assert _Stalls.calls > 35  # the stall happened, and the controller came back
+    assert _Stalls.calls > 32  # the stall happened, and the controller came back
     assert faulty.late_plan_steps >= 3, faulty  # flown on its shifted plan meanwhile
     # Shorter than controller_timeout_s: no interlock, it flocked on and landed.
     assert faulty.action == "NONE" and "controller_failure" not in _event_kinds(summary, FAULTY)
     assert _by_sysid(state, 2)["landed"]
+
+
+class _StallsWhenTold(LocalController):
+    """Every solve takes 0.3 s, past every deadline, once ``stalled`` is set."""
+
+    stalled = threading.Event()
+
+    def solve(self):  # type: ignore[override]
+        if type(self).stalled.is_set():
+            threading.Event().wait(0.3)
+        return super().solve()
+
+
+def _all_stall(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
+    ctrls = list(default_controllers(flock, admm, n))
+    for c in ctrls:
+        c.__class__ = _StallsWhenTold
+    return ctrls
+
+
+def _xy(snap: Any) -> tuple[np.ndarray, np.ndarray]:
+    p = np.array([v.position_enu_m[:2] for v in snap.vehicles])
+    v = np.array([v.velocity_enu_mps[:2] for v in snap.vehicles])
+    return p, v
+
+
+def test_a_flock_whose_controllers_all_stall_stops_together_in_formation() -> None:
+    data = mission_data(flock_s=9.0)
+    _StallsWhenTold.stalled.clear()
+    seen: dict[str, Any] = {}
+
+    def stall_everyone(p: SitlProcess, s: Station) -> None:
+        _StallsWhenTold.stalled.set()
+        for _ in range(80):  # until every vehicle brakes (1 s controller timeout), <= 8 s
+            snap = s.snapshot()
+            if snap is not None and all(v.action == "BRAKE" for v in snap.vehicles):
+                seen["braking"] = _xy(snap)
+                break
+            threading.Event().wait(0.1)
+        for _ in range(50):  # until all are at rest, <= 5 s
+            snap = s.snapshot()
+            _, vel = _xy(snap)
+            if np.linalg.norm(vel, axis=1).max() < 0.05:
+                seen["rest"] = _xy(snap)
+                break
+            threading.Event().wait(0.1)
+
+    try:
+        summary, state, station = _fly_with_fault(data, stall_everyone, controllers=_all_stall)
+    finally:
+        _StallsWhenTold.stalled.clear()
+    assert "braking" in seen and "rest" in seen, seen.keys()
+    assert summary.separation_violations == 0, summary.min_separation_m
+    for v in summary.vehicles:
+        assert "controller_failure" in _event_kinds(summary, v.vehicle_id)
+        assert v.action == Action.BRAKE.name
+        assert _by_sysid(state, int(v.vehicle_id[1:]))["landed"]  # braked, then landed
+    # On the common clock of the stop, each pair's distance changes by at most what
+    # flying on at their relative velocity for T/2 would change it (plus tracking).
+    half_t = 0.5 * station.mission.flock.max_speed_mps / station.mission.flock.max_accel_mps2
+    (p0, v0), (p1, _) = seen["braking"], seen["rest"]
+    for i in range(len(p0)):
+        travel = float(np.linalg.norm(p1[i] - p0[i]))
+        assert travel <= np.linalg.norm(v0[i]) * half_t + 0.15, (i, travel)
+        for j in range(i):
+            change = abs(np.linalg.norm(p1[i] - p1[j]) - np.linalg.norm(p0[i] - p0[j]))
+            assert change <= np.linalg.norm(v0[i] - v0[j]) * half_t + 0.15, (i, j, change)
 
 
 def test_an_emergency_stop_of_one_vehicle_lands_it_and_the_others_fly_on() -> None:
