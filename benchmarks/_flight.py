@@ -13,11 +13,25 @@ from typing import Any
 from groundstation.runtime.station import FlightSummary
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux), or "" where it cannot be read: the same VM size
+    can land on different processors, and the figures differ with them."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
 def machine() -> dict[str, Any]:
     """The facts of this machine that a figure needs next to it."""
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "cpu_model": cpu_model(),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
     }

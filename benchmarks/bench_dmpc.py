@@ -36,6 +36,7 @@ from typing import Any
 
 import daqp
 import numpy as np
+from _flight import cpu_model
 
 from groundstation.control.factory import make_controller
 from sim.runner import run_scenario
@@ -246,6 +247,7 @@ def main() -> None:
     meta = {
         "machine": platform.platform(),
         "processor": platform.processor(),
+        "cpu_model": cpu_model(),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "numpy": np.__version__,

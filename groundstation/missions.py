@@ -340,8 +340,9 @@ def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
     obstacles, tracked = _obstacles(p, root.get("obstacles", []), flock)
     interlocks = _interlocks(p, root.get("interlocks", {}))
     # A late controller's vehicle flies on along its last plan until the interlock
-    # trips. Only the plan's first half is worth flying: its tail is the terminal law
-    # (7f) steering every vehicle to the same reference, which brings vehicles together.
+    # trips and it stops. Near its end a plan may bring a pair to r_n still closing in
+    # (separation (6) binds only up to H; the terminal law (7f) steers every vehicle to
+    # the same reference): a stop begun there carries them below the floor.
     plan_s = 0.5 * flock.horizon * flock.sample_time_s
     if interlocks.controller_timeout_s > plan_s + 1e-9:
         raise p.fail(
