@@ -60,7 +60,14 @@ def paper_warnings(flock: FlockParams, admm: AdmmParams) -> list[str]:
         else:
             out.append(msg + '; running the untightened controller (admm.tightening = "none")')
     if not assumption2_holds(flock):
-        out.append(assumption2_message(flock))
+        hint = (
+            " (admm.avoid_uncoordinated is on: mates within that reach are avoided as"
+            " moving obstacles)"
+            if admm.avoid_uncoordinated
+            else "; admm.avoid_uncoordinated = true avoids mates within that reach as"
+            " moving obstacles"
+        )
+        out.append(assumption2_message(flock) + hint)
     return out
 
 

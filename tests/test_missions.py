@@ -99,6 +99,14 @@ def test_a_controller_timeout_longer_than_half_the_plan_is_refused() -> None:
     _refused(data, "interlocks.controller_timeout_s", "half the plan")
 
 
+def test_the_experiment_avoids_uncoordinated_mates_and_the_option_is_typed() -> None:
+    assert load_mission(ROOT / "examples" / "experiment-cf.toml").admm.avoid_uncoordinated
+    assert not mission_from_mapping(_example(), "m.toml").admm.avoid_uncoordinated
+    data = _example()
+    data["admm"]["avoid_uncoordinated"] = "yes"
+    _refused(data, "admm.avoid_uncoordinated", "bool")
+
+
 def test_the_sequence_must_make_sense() -> None:
     data = _example()
     data["sequence"] = [{"action": "connect"}, {"action": "takeoff", "altitude_m": 2.0}]

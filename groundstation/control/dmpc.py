@@ -29,7 +29,11 @@ from groundstation.control.model import (
     terminal_design,
 )
 from groundstation.control.params import AdmmParams, FlockParams
-from groundstation.control.problem import obstacle_predictions, reference_trajectory
+from groundstation.control.problem import (
+    obstacle_predictions,
+    reference_trajectory,
+    with_uncoordinated,
+)
 from groundstation.control.solver import Backend
 from groundstation.control.types import (
     ControlOutput,
@@ -119,9 +123,16 @@ class DmpcController:
         for i, ctrl in enumerate(self.controllers):
             for msg in ctrl.announce(k, x[i], ref, neighbours[i]):
                 transport.send(msg)
-        for ctrl, inbox in zip(self.controllers, self._inboxes(transport), strict=True):
+        obstacles_of = [(obs_pos, obs_r)] * n
+        if self.admm.avoid_uncoordinated:
+            obstacles_of = with_uncoordinated(
+                obs_pos, obs_r, state.position_m, state.velocity_mps, neighbours, flock
+            )
+        for ctrl, inbox, obs in zip(
+            self.controllers, self._inboxes(transport), obstacles_of, strict=True
+        ):
             anns = [m for m in inbox if isinstance(m, StateAnnouncement)]
-            ctrl.begin_step(ref, anns, obs_pos, obs_r)
+            ctrl.begin_step(ref, anns, *obs)
 
         # (12) after each iteration, for the whole flock or per neighbourhood
         # (AdmmParams.stop); a vehicle that stops solves no more and its neighbours take

@@ -22,6 +22,7 @@ import numpy as np
 
 from groundstation.control.geometry import InscribedPolytope, inscribed_polytope
 from groundstation.control.model import DoubleIntegrator, TerminalDesign
+from groundstation.control.params import FlockParams
 from groundstation.control.types import FloatArray, frozen_array
 
 _PLAN_TOLERANCE_M = 1e-6  # a plan within this of a bound meets it (solver tolerance)
@@ -717,6 +718,50 @@ def reference_trajectory(model: DoubleIntegrator, x_r: FloatArray, horizon: int)
     for t in range(horizon):
         out[t + 1] = model.a @ out[t]
     return out
+
+
+def uncoordinated_obstacles(
+    position_m: FloatArray,
+    velocity_mps: FloatArray,
+    neighbours: Sequence[Sequence[int]],
+    flock: FlockParams,
+) -> list[tuple[FloatArray, FloatArray]]:
+    """Per vehicle, the mates it does not coordinate with but could meet, as obstacles.
+
+    For vehicle i: every j ∉ N_i ∪ {i} within 2(H+1)T_s v̄ + r_n of it (the reach of
+    Assumption 2: nearer than this, two vehicles at v̄ can meet within the horizon),
+    predicted at constant velocity (17), at distance r_n. Returns (positions (k_i, H, m),
+    radii (k_i,)) for each row of ``position_m`` (n, m), ordered by j.
+    """
+    n = position_m.shape[0]
+    reach = 2.0 * (flock.horizon + 1) * flock.sample_time_s * flock.max_speed_mps + flock.r_sep_m
+    gap = np.linalg.norm(position_m[:, None, :] - position_m[None, :, :], axis=2)
+    out: list[tuple[FloatArray, FloatArray]] = []
+    for i in range(n):
+        near = gap[i] <= reach
+        near[i] = False
+        near[list(neighbours[i])] = False
+        mates = [(position_m[j], velocity_mps[j], flock.r_sep_m) for j in np.flatnonzero(near)]
+        out.append(
+            obstacle_predictions(mates, flock.sample_time_s, flock.horizon, position_m.shape[1])
+        )
+    return out
+
+
+def with_uncoordinated(
+    obstacle_position_m: FloatArray,
+    obstacle_radius_m: FloatArray,
+    position_m: FloatArray,
+    velocity_mps: FloatArray,
+    neighbours: Sequence[Sequence[int]],
+    flock: FlockParams,
+) -> list[tuple[FloatArray, FloatArray]]:
+    """The obstacles of each vehicle's P_i: the shared ones, then its
+    :func:`uncoordinated_obstacles`."""
+    return [
+        (np.concatenate([obstacle_position_m, pos]), np.concatenate([obstacle_radius_m, r]))
+        for pos, r in uncoordinated_obstacles(position_m, velocity_mps, neighbours, flock)
+    ]
 
 
 def obstacle_predictions(

@@ -42,7 +42,11 @@ from groundstation.control.dmpc import DmpcController
 from groundstation.control.graph import neighbour_sets
 from groundstation.control.model import DoubleIntegrator
 from groundstation.control.params import AdmmParams, FlockParams
-from groundstation.control.problem import obstacle_predictions, reference_trajectory
+from groundstation.control.problem import (
+    obstacle_predictions,
+    reference_trajectory,
+    with_uncoordinated,
+)
 from groundstation.control.types import FloatArray, Obstacle, Reference
 from groundstation.runtime.transport import Departed, Mailbox, QueueTransport
 
@@ -450,11 +454,15 @@ class ThreadedDmpc:
         )
         positions = np.array([states[i][: flock.dim] for i in active]).reshape(-1, flock.dim)
         local = neighbour_sets(positions, flock.r_comm_m) if active else []
+        obstacles_of = [(obs_pos, obs_r)] * len(active)
+        if self.admm.avoid_uncoordinated and active:
+            velocities = np.array([states[i][flock.dim :] for i in active])
+            obstacles_of = with_uncoordinated(obs_pos, obs_r, positions, velocities, local, flock)
         for a, i in enumerate(active):
             nbrs = tuple(active[b] for b in local[a])
             self._boxes[i].put(
                 StepCommand(
-                    k, np.asarray(states[i], float), ref, nbrs, obs_pos, obs_r, worker_deadline
+                    k, np.asarray(states[i], float), ref, nbrs, *obstacles_of[a], worker_deadline
                 )
             )
 

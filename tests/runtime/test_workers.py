@@ -12,7 +12,9 @@ import pytest
 
 from groundstation.control.admm import LocalController
 from groundstation.control.dmpc import DmpcController
+from groundstation.control.graph import neighbour_sets
 from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.control.problem import uncoordinated_obstacles
 from groundstation.runtime.workers import ThreadedDmpc, default_controllers
 from sim.flock import step_flock
 from sim.scenario import load_builtin
@@ -57,9 +59,17 @@ def _run_both(scenario, steps: int):
         threaded.close()
 
 
-@pytest.mark.parametrize("stop", ["global", "local"])
-def test_threaded_workers_apply_the_inputs_of_the_synchronous_controller(paper, stop) -> None:
-    scenario = dataclasses.replace(paper, admm=dataclasses.replace(paper.admm, stop=stop))
+@pytest.mark.parametrize(("stop", "avoid"), [("global", False), ("local", False), ("global", True)])
+def test_threaded_workers_apply_the_inputs_of_the_synchronous_controller(
+    paper, stop, avoid
+) -> None:
+    admm = dataclasses.replace(paper.admm, stop=stop, avoid_uncoordinated=avoid)
+    scenario = dataclasses.replace(paper, admm=admm)
+    if avoid:  # the paper's start has mates beyond r_c within Assumption 2's reach
+        s = scenario.initial_state
+        nbrs = neighbour_sets(s.position_m, scenario.flock.r_comm_m)
+        extra = uncoordinated_obstacles(s.position_m, s.velocity_mps, nbrs, scenario.flock)
+        assert sum(pos.shape[0] for pos, _ in extra) > 0
     assert _run_both(scenario, steps=12) < 1e-9
 
 

@@ -1,0 +1,75 @@
+"""Mates beyond r_c but within Assumption 2's reach, avoided as moving obstacles."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from groundstation.control.dmpc import DmpcController
+from groundstation.control.model import DoubleIntegrator, assumption2_holds
+from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.control.problem import uncoordinated_obstacles
+from groundstation.control.types import FlockState, Reference
+
+# The paper's experiment (Sec. VII): Assumption 2 asks r_c > 1.21 m, r_c is 0.35 m.
+EXPERIMENT = FlockParams(
+    dim=2,
+    sample_time_s=0.1,
+    horizon=15,
+    max_speed_mps=0.3,
+    max_accel_mps2=0.2,
+    r_sep_m=0.25,
+    r_comm_m=0.35,
+    r_obs_m=0.25,
+)
+
+
+def test_the_mates_within_reach_but_not_neighbours_become_obstacles_at_r_n() -> None:
+    position = np.array([[0.0, 0.0], [0.3, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    velocity = np.array([[0.1, 0.0], [0.0, 0.0], [-0.3, 0.0], [0.0, 0.0]])
+    neighbours = [(1,), (0,), (), ()]  # r_c = 0.35
+    out = uncoordinated_obstacles(position, velocity, neighbours, EXPERIMENT)
+    pos0, r0 = out[0]  # vehicle 0: 1 is a neighbour, 2 within 1.21 m, 3 beyond
+    assert pos0.shape == (1, 15, 2)
+    np.testing.assert_allclose(r0, [0.25])
+    t = 0.1 * np.arange(1, 16)
+    np.testing.assert_allclose(pos0[0, :, 0], 1.0 - 0.3 * t)  # (17): constant velocity
+    pos3, _ = out[3]  # vehicle 3: 2 is 1.0 m away, 1 is 1.7 m, 0 is 2.0 m
+    np.testing.assert_allclose(pos3[:, 0, 0], [1.0 - 0.03])
+    assert out[1][0].shape[0] == 1  # vehicle 1: 2 (0.7 m); 0 is its neighbour
+
+
+def _closest_approach(admm: AdmmParams, steps: int = 60) -> float:
+    """Two vehicles head-on at v̄ from 1.1 m apart, the reference between them."""
+    flock = EXPERIMENT
+    model = DoubleIntegrator(2, flock.sample_time_s)
+    ctrl = DmpcController(flock, admm, 2)
+    q = np.array([[-0.55, 0.0], [0.55, 0.01]])
+    p = np.array([[0.3, 0.0], [-0.3, 0.0]])
+    reference = Reference(np.zeros(2), np.zeros(2))
+    closest = np.inf
+    for _ in range(steps):
+        u = ctrl.step(FlockState(q, p), reference, ()).input_mps2
+        x = np.hstack([q, p]) @ model.a.T + u @ model.b.T
+        q, p = x[:, :2], x[:, 2:]
+        closest = min(closest, float(np.linalg.norm(q[0] - q[1])))
+    return closest
+
+
+def test_the_papers_experiment_parameters_let_mates_meet_unless_they_avoid_each_other() -> None:
+    assert not assumption2_holds(EXPERIMENT)
+    r_n = EXPERIMENT.r_sep_m
+    # Seen only at r_c = 0.35 m while closing at 0.6 m/s with ū = 0.2: too late to stop
+    # short of r_n (0.21 m here; 0.16 m in a flight of the experiment).
+    assert _closest_approach(AdmmParams()) < r_n - 0.02
+    # Avoided from 1.21 m as constant-velocity obstacles, then coordinated at r_c.
+    assert _closest_approach(replace(AdmmParams(), avoid_uncoordinated=True)) >= r_n
+
+
+def test_with_assumption_2_there_is_nothing_to_avoid() -> None:
+    flock = replace(EXPERIMENT, r_comm_m=1.3)
+    assert assumption2_holds(flock)
+    position = np.array([[0.0, 0.0], [1.25, 0.0]])
+    out = uncoordinated_obstacles(position, np.zeros((2, 2)), [(), ()], flock)
+    assert all(pos.shape[0] == 0 for pos, _ in out)  # 1.25 m is beyond the 1.21 m reach
