@@ -13,7 +13,10 @@ so tests drive it frame by frame. Per frame:
    ``gate_m + max_speed_mps · dt`` of its prediction, so a swapped or mislabelled body
    (another vehicle's position under this name) is rejected and counted. A new or lost
    track needs ``reacquire_frames`` consecutive consistent samples, and a lost one must
-   reappear within ``gate_m + max_speed_mps · (time since last seen)`` of where it was.
+   reappear within ``gate_m + max_speed_mps · (time since last seen)`` of where it was,
+   Any sample nearer to where another body was last seen than to where this one
+   should be is rejected too: the gate widens with time, and a swap that lasts must
+   not hand one vehicle the other's track.
 6. Velocity: each accepted sample updates the body's constant-velocity Kalman filter;
    the published pose has the measured position and the filtered velocity.
 
@@ -199,6 +202,14 @@ class MocapTracker:
                     track.candidate = False  # an inconsistent candidate: start over below
                 else:
                     return
+        if self._looks_like_another(track, position, sample_s):
+            # Nearer to where another body is than to where this one should be: that
+            # body under a wrong name. (The gate alone widens with the time since the
+            # last accepted sample, so a swap that lasts takes the other's track.)
+            track.jump_rejected += 1
+            self._counts["jump_rejected"] += 1
+            track.candidate = False
+            return
         if not track.tracking and not track.candidate:
             if track.last_position is not None and track.last_sample_s is not None:
                 # Reappearing: only near where it could have got to.
@@ -235,6 +246,25 @@ class MocapTracker:
         track.latency_s = latency
         track.accepted += 1
         self._counts["bodies_accepted"] += 1
+
+    def _looks_like_another(self, track: _Track, position: FloatArray, sample_s: float) -> bool:
+        """Whether ``position`` is nearer to where another body was last seen than to
+        where ``track``'s should be (its prediction while tracked, else where it was
+        last seen; for a body never seen, within the gate of another)."""
+        if track.tracking:
+            own = _distance(position, track.filter.predict_position(sample_s))
+        elif track.last_position is not None:
+            own = _distance(position, track.last_position)
+        else:
+            own = self._config.gate_m
+        if own <= 0.5 * self._config.gate_m:
+            return False  # where this body should be: the common case, no search
+        return any(
+            other is not track
+            and other.last_position is not None
+            and _distance(position, other.last_position) < own
+            for other in self._tracks.values()
+        )
 
     # ---- monitoring ------------------------------------------------------------------
 

@@ -208,6 +208,26 @@ def test_swapped_names_are_rejected_by_the_gate() -> None:
     assert tracker.poses()["va"].time_s == pytest.approx(t)  # right names: accepted again
 
 
+def test_a_swap_longer_than_the_dropout_timeout_never_hands_over_a_track() -> None:
+    # Two bodies 0.3 m apart (inside the reacquisition radius once a track is lost):
+    # the names are mixed up for 0.2 s, twice the dropout timeout.
+    tracker = MocapTracker(config(dropout_timeout_s=0.1))
+    place = {"a": [0.0, 0.0, 1.0], "b": [0.3, 0.0, 1.0]}
+    t = feed(tracker, 0.0, 20, lambda t: place)
+    for _ in range(20):
+        tracker.update(frame(t, {"a": place["b"], "b": place["a"]}))
+        tracker.check(t)
+        t += DT
+        for vehicle, body in (("va", "a"), ("vb", "b")):
+            pose = tracker.poses()[vehicle]
+            np.testing.assert_allclose(pose.position_enu_m, place[body])  # never the other's
+            assert np.linalg.norm(pose.velocity_enu_mps) < 0.05
+    assert not tracker.statuses(t)["va"].tracking  # lost: the pose-loss interlock's case
+    t = feed(tracker, t, 5, lambda t: place)  # right names again: taken back
+    assert tracker.statuses(t)["va"].tracking and tracker.statuses(t)["vb"].tracking
+    np.testing.assert_allclose(tracker.poses()["va"].position_enu_m, place["a"])
+
+
 def test_a_name_twice_in_one_frame_is_dropped() -> None:
     tracker = MocapTracker(config())
     raw = (RawBody("a", np.zeros(3)), RawBody("a", np.ones(3)))
