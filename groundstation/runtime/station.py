@@ -446,6 +446,8 @@ class Station:
         for v in self._vehicles:
             if v.status == Status.FLOCKING:
                 v.stop = None  # a fresh stop on pause, none on resume
+                # Controllers idle while paused: the timeout restarts when they resume.
+                v.last_result_s = None
         self._mission_event("pause" if paused else "resume")
 
     def _hold_one(self, vehicle_id: str) -> None:
@@ -725,7 +727,10 @@ class Station:
                 v.last_pose = tel.pose
             flying = v.status in (Status.FLOCKING, Status.OVERRIDDEN) and v.took_off
             views[v.vid] = VehicleView(
-                tel, ControllerHealth(v.last_result_s, v.error, v.fallback_streak), flying
+                tel,
+                ControllerHealth(v.last_result_s, v.error, v.fallback_streak),
+                flying,
+                controlled=v.status == Status.FLOCKING and not self._paused,
             )
         return views
 

@@ -246,11 +246,15 @@ class VehicleView:
         telemetry: The bridge's latest snapshot.
         controller: Its controller's health.
         flying: The mission considers it airborne and under flock control.
+        controlled: Its flock controller is meant to be producing results (it flocks and
+            the flock is not paused); only then is the controller's health checked.
+            Without a result yet, its timeout runs from when this last became true.
     """
 
     telemetry: Telemetry
     controller: ControllerHealth
     flying: bool
+    controlled: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -309,7 +313,7 @@ class SafetySupervisor:
         self._lost: dict[str, bool] = dict.fromkeys(ids, False)
         # (vehicle, kind) -> highest level reported while the condition lasts.
         self._active: dict[tuple[str, str], int] = {}
-        self._flying_since: dict[str, float] = {}
+        self._controlled_since: dict[str, float] = {}
         self._kill_requests: dict[str, tuple[str | None, float]] = {}
         # (vehicle, kind) -> (time of the last report, setpoints not reported since).
         self._setpoint_reports: dict[tuple[str, str], tuple[float, int]] = {}
@@ -384,10 +388,10 @@ class SafetySupervisor:
         found: dict[str, dict[str, _Condition]] = {v: {} for v in self._ids}
         for vehicle_id in self._ids:
             maybe_view = views.get(vehicle_id)
-            if maybe_view is not None and maybe_view.flying:
-                self._flying_since.setdefault(vehicle_id, now_s)
+            if maybe_view is not None and maybe_view.flying and maybe_view.controlled:
+                self._controlled_since.setdefault(vehicle_id, now_s)
             else:
-                self._flying_since.pop(vehicle_id, None)
+                self._controlled_since.pop(vehicle_id, None)
             for found_condition in self._vehicle_conditions(now_s, vehicle_id, maybe_view):
                 found[vehicle_id][found_condition.kind] = found_condition
         for vehicle_id, found_condition in self._separation_conditions(views):
@@ -460,7 +464,7 @@ class SafetySupervisor:
                 level, action, detail = fence_condition
                 add("geofence", detail, level=level, action=action)
 
-        controller = self._controller_problems(now_s, vehicle_id, view)
+        controller = self._controller_problems(now_s, vehicle_id, view) if view.controlled else []
         if controller:
             add("controller_failure", "; ".join(controller))
         return out
@@ -519,7 +523,7 @@ class SafetySupervisor:
         if health.error is not None:
             problems.append(f"controller raised: {health.error}")
         if health.last_result_s is None:
-            age = now_s - self._flying_since[vehicle_id]
+            age = now_s - self._controlled_since[vehicle_id]
             if age > cfg.controller_timeout_s:
                 problems.append(
                     f"no controller result {age:.2f} s after joining the flock "

@@ -100,6 +100,28 @@ def view(
     )
 
 
+def test_a_paused_flock_is_not_a_controller_failure_and_gets_a_fresh_timeout() -> None:
+    sup = supervisor()
+    timeout = CFG.controller_timeout_s
+    t = NOW
+    for _ in range(10):  # paused for 10 timeouts: the controllers idle by design
+        paused = dataclasses.replace(
+            view("v1", now_s=t, result_age_s=t - NOW + 1.0), controlled=False
+        )
+        assert "controller_failure" not in [
+            k for _, k in kinds(sup.evaluate(t, healthy(t, v1=paused)))
+        ]
+        t += timeout
+    # Resumed (the station forgets the last result): the timeout runs from now.
+    resumed = view("v1", now_s=t, result_age_s=None)
+    assert not sup.evaluate(t, healthy(t, v1=resumed))
+    later = t + timeout - EPS
+    assert not sup.evaluate(later, healthy(later, v1=view("v1", now_s=later, result_age_s=None)))
+    late = t + timeout + EPS
+    events = sup.evaluate(late, healthy(late, v1=view("v1", now_s=late, result_age_s=None)))
+    assert kinds(events) == [("v1", "controller_failure")]
+
+
 def healthy(now_s: float = NOW, **overrides: VehicleView) -> dict[str, VehicleView]:
     views = {v: view(v, now_s=now_s) for v in IDS}
     views.update(overrides)
