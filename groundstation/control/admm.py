@@ -42,7 +42,7 @@ from groundstation.control.problem import (
     linear_term_base,
     predict_states,
 )
-from groundstation.control.solver import Backend, QpWorkspace
+from groundstation.control.solver import Backend, QpWorkspace, flock_workspace
 from groundstation.control.types import FloatArray, frozen_array
 
 
@@ -229,7 +229,7 @@ class LocalController:
                 relax_from_step=1,  # the warm plan is a feasible point of P_i
             )
             self._structures[members] = st
-            self._workspaces[members] = QpWorkspace(self._backend)
+            self._workspaces[members] = flock_workspace(self._backend, self._flock.r_sep_m)
         return st
 
     # -- phase 0 -------------------------------------------------------------------------

@@ -24,7 +24,7 @@ from groundstation.control.problem import (
     predict_states,
     reference_trajectory,
 )
-from groundstation.control.solver import Backend, QpWorkspace
+from groundstation.control.solver import Backend, flock_workspace
 from groundstation.control.types import (
     ControlOutput,
     ControlStats,
@@ -70,7 +70,7 @@ class CentralizedController:
             polygon_sides=flock.polygon_sides,
             relax_from_step=flock.horizon,
         )
-        self._workspace = QpWorkspace(backend)
+        self._workspace = flock_workspace(backend, flock.r_sep_m)
         self.reset()
 
     def reset(self) -> None:

@@ -436,6 +436,12 @@ class _DaqpRestricted:
         return model, seeded
 
 
+KEEP_SLACK_PER_R_SEP = 0.12
+"""Rows this close to their bound (as a fraction of r_n) start in the working set."""
+ADD_MARGIN_PER_R_SEP = 0.06
+"""When rows are added, those this close (as a fraction of r_n) come along."""
+
+
 class QpWorkspace:
     """Warm-started, in-place-updated solver of successive instances of one QP structure.
 
@@ -590,6 +596,23 @@ class QpWorkspace:
             solve_ms=1e3 * (time.perf_counter() - start),
             max_violation=violation,
         )
+
+
+def flock_workspace(backend: Backend, r_sep_m: float) -> QpWorkspace:
+    """A :class:`QpWorkspace` for a flock problem: working-set margins on the scale of r_n.
+
+    The rows are in metres (separation, obstacles) and in m/s and m/s² (bounds that
+    scale with the flock's size too), so the margins that pick the first working set
+    scale with r_n. Measured on the sitl-10 mission's own flight states (r_n = 1.5 m,
+    same inputs to 1e-11): 0.6 / 0.3 (fixed, tuned on the paper's r_n = 5 m) gave a
+    21.2 ms median step, 0.18 / 0.09 gave 15.0 ms; the experiment (r_n = 0.25 m) went
+    from 6.3 to 3.1 ms a step; the paper scenario is unchanged (docs/benchmarks.md).
+    """
+    return QpWorkspace(
+        backend,
+        keep_slack=KEEP_SLACK_PER_R_SEP * r_sep_m,
+        add_margin=ADD_MARGIN_PER_R_SEP * r_sep_m,
+    )
 
 
 def _finite(arr: np.ndarray) -> bool:

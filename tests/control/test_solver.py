@@ -404,3 +404,33 @@ def test_soft_rows_of_an_infeasible_qp_give_way_and_the_hard_rows_hold() -> None
 def test_unknown_backend_is_a_model_error() -> None:
     with pytest.raises(ModelError):
         QpWorkspace("osqp")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("name", ["experiment", "paper"])
+def test_the_flock_working_set_margins_change_the_time_not_the_solution(
+    name: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Margins on the scale of r_n pick the first working set; the rows it misses are
+    added until none is violated, so the inputs are those of a full working set."""
+    from groundstation.control import solver
+    from groundstation.control.dmpc import DmpcController
+    from sim.runner import run_scenario
+    from sim.scenario import load_builtin
+
+    scenario = load_builtin(name)
+    n = scenario.initial_state.n
+
+    def inputs() -> np.ndarray:
+        ctrl = DmpcController(scenario.flock, scenario.admm, n)
+        run = run_scenario(scenario, ctrl, steps=25)
+        return np.array([r.input_mps2 for r in run.records])
+
+    scaled = inputs()
+    margins = solver.flock_workspace("daqp", scenario.flock.r_sep_m)
+    assert margins._keep_slack == pytest.approx(0.12 * scenario.flock.r_sep_m)
+    monkeypatch.setattr(
+        solver, "flock_workspace", lambda backend, r: QpWorkspace(backend, keep_slack=1e9)
+    )
+    monkeypatch.setattr("groundstation.control.admm.flock_workspace", solver.flock_workspace)
+    every_row = inputs()
+    np.testing.assert_allclose(scaled, every_row, atol=1e-8)
