@@ -418,9 +418,14 @@ class _DaqpRestricted:
         sense[:ne] = _DAQP_EQUALITY
         seeded = self._active_of is qp.c
         if seeded:
-            sense[ne + np.flatnonzero(np.isin(rows, self._active_rows))] = _DAQP_ACTIVE
+            # Row masks over C rather than np.isin (a sort per call, for a few rows).
+            active = np.zeros(qp.c.shape[0], dtype=bool)
+            active[self._active_rows] = True
+            sense[ne + np.flatnonzero(active[rows])] = _DAQP_ACTIVE
             soft_rows = rows[np.flatnonzero(soft)]
-            sense[ne + k + np.flatnonzero(np.isin(soft_rows, self._active_slacks))] = _DAQP_ACTIVE
+            active[:] = False
+            active[self._active_slacks] = True
+            sense[ne + k + np.flatnonzero(active[soft_rows])] = _DAQP_ACTIVE
         eye = self._eye.get(n)
         if eye is None:
             eye = self._eye[n] = np.eye(n)
