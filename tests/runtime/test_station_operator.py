@@ -78,9 +78,9 @@ def test_an_operator_steps_through_the_mission_and_acts_on_the_flock() -> None:
             )
             station.land("v3")
             snap = _until(station, lambda s: s.vehicles[2].landed and not s.vehicles[2].armed, 30)
-            assert snap.vehicles[0].status == "flocking" and snap.vehicles[3].status == "flocking", [
-                (e.vehicle_id, e.kind, e.detail) for e in snap.events
-            ]
+            events = [(e.vehicle_id, e.kind, e.detail) for e in snap.events]
+            assert snap.vehicles[0].status == "flocking", events
+            assert snap.vehicles[3].status == "flocking", events
             with pytest.raises(ValueError):
                 station.hold("v9")
 
