@@ -39,9 +39,10 @@ from groundstation.runtime.station import FlightSummary, Station  # noqa: E402
 SPACING_M = 0.35
 
 
-def experiment_mission(crazyflies: int, seconds: float) -> Mission:
+def experiment_mission(crazyflies: int, seconds: float, *, avoid: bool = True) -> Mission:
     """``examples/experiment-cf.toml`` with ``crazyflies`` vehicles on free ports."""
     data: dict[str, Any] = tomllib.loads((ROOT / "examples" / "experiment-cf.toml").read_text())
+    data["admm"]["avoid_uncoordinated"] = avoid
     vehicles = data["vehicles"]
     if crazyflies > len(vehicles):  # all on one grid, r_c apart, from the first's start
         x0, y0 = vehicles[0]["start_m"]
@@ -101,15 +102,21 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=30.0, help="flocking time")
     ap.add_argument("--no-pin", action="store_true", help="let the station's threads use every CPU")
     ap.add_argument(
+        "--no-avoid",
+        action="store_true",
+        help="admm.avoid_uncoordinated = false (the paper's controller: mates beyond r_c unseen)",
+    )
+    ap.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_experiment.json"
     )
     args = ap.parse_args()
-    mission = experiment_mission(args.crazyflies, args.seconds)
+    mission = experiment_mission(args.crazyflies, args.seconds, avoid=not args.no_avoid)
     start = time.time()
     s = fly(mission, pin_cpu=not args.no_pin)
     result = {
         "machine": machine(),
         "crazyflies": args.crazyflies,
+        "avoid_uncoordinated": not args.no_avoid,
         "mocap_rate_hz": mission.mocap.rate_hz if mission.mocap else None,
         **flight_figures(s),
         "min_obstacle_distance_m": s.min_obstacle_distance_m,

@@ -76,7 +76,8 @@ class AdmmParams:
             vehicle stops once all residuals of the flock are <= ε. Both stop at the
             iteration cap (docs/paper-notes.md).
         avoid_uncoordinated: Flock mates outside N_i(k) but within the reach of
-            Assumption 2 (2(H+1)T_s v̄ + r_n) enter P_i as obstacles (16) at r_n, moving
+            Assumption 2 (2(H+1)T_s v̄ + r_n), whose constant-velocity course comes
+            within r_c of i's in the horizon, enter P_i as obstacles (16) at r_n, moving
             at their measured velocity (17). Where Assumption 2 holds there are none;
             where it does not (the paper's own parameters), a mate can otherwise close
             in unseen until it is too late to stop (docs/paper-notes.md).

@@ -726,19 +726,29 @@ def uncoordinated_obstacles(
     neighbours: Sequence[Sequence[int]],
     flock: FlockParams,
 ) -> list[tuple[FloatArray, FloatArray]]:
-    """Per vehicle, the mates it does not coordinate with but could meet, as obstacles.
+    """Per vehicle, the mates it does not coordinate with but is about to meet, as obstacles.
 
     For vehicle i: every j ∉ N_i ∪ {i} within 2(H+1)T_s v̄ + r_n of it (the reach of
-    Assumption 2: nearer than this, two vehicles at v̄ can meet within the horizon),
-    predicted at constant velocity (17), at distance r_n. Returns (positions (k_i, H, m),
-    radii (k_i,)) for each row of ``position_m`` (n, m), ordered by j.
+    Assumption 2: nearer than this, two vehicles at v̄ can meet within the horizon) whose
+    constant-velocity course comes within r_c of i's in the next (H+1)T_s (it is about
+    to become a neighbour, possibly too fast to stop: mates keeping their distance cost
+    nothing), predicted at constant velocity (17), at distance r_n. Returns (positions
+    (k_i, H, m), radii (k_i,)) for each row of ``position_m`` (n, m), ordered by j.
     """
     n = position_m.shape[0]
-    reach = 2.0 * (flock.horizon + 1) * flock.sample_time_s * flock.max_speed_mps + flock.r_sep_m
-    gap = np.linalg.norm(position_m[:, None, :] - position_m[None, :, :], axis=2)
+    span = (flock.horizon + 1) * flock.sample_time_s
+    reach = 2.0 * span * flock.max_speed_mps + flock.r_sep_m
+    rel = position_m[None, :, :] - position_m[:, None, :]  # q_j - q_i
+    vel = velocity_mps[None, :, :] - velocity_mps[:, None, :]
+    speed2 = np.einsum("ijk,ijk->ij", vel, vel)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        when = np.where(speed2 > 0.0, -np.einsum("ijk,ijk->ij", rel, vel) / speed2, 0.0)
+    when = np.clip(when, 0.0, span)
+    closest = np.linalg.norm(rel + vel * when[:, :, None], axis=2)
+    gap = np.linalg.norm(rel, axis=2)
     out: list[tuple[FloatArray, FloatArray]] = []
     for i in range(n):
-        near = gap[i] <= reach
+        near = (gap[i] <= reach) & (closest[i] <= flock.r_comm_m)
         near[i] = False
         near[list(neighbours[i])] = False
         mates = [(position_m[j], velocity_mps[j], flock.r_sep_m) for j in np.flatnonzero(near)]

@@ -25,19 +25,22 @@ EXPERIMENT = FlockParams(
 )
 
 
-def test_the_mates_within_reach_but_not_neighbours_become_obstacles_at_r_n() -> None:
-    position = np.array([[0.0, 0.0], [0.3, 0.0], [1.0, 0.0], [2.0, 0.0]])
-    velocity = np.array([[0.1, 0.0], [0.0, 0.0], [-0.3, 0.0], [0.0, 0.0]])
-    neighbours = [(1,), (0,), (), ()]  # r_c = 0.35
+def test_the_mates_about_to_meet_but_not_neighbours_become_obstacles_at_r_n() -> None:
+    position = np.array([[0.0, 0.0], [0.3, 0.0], [1.0, 0.0], [2.0, 0.0], [0.0, 0.6]])
+    velocity = np.array([[0.1, 0.0], [0.0, 0.0], [-0.3, 0.0], [0.0, 0.0], [0.1, 0.0]])
+    neighbours = [(1,), (0,), (), (), ()]  # r_c = 0.35
     out = uncoordinated_obstacles(position, velocity, neighbours, EXPERIMENT)
-    pos0, r0 = out[0]  # vehicle 0: 1 is a neighbour, 2 within 1.21 m, 3 beyond
-    assert pos0.shape == (1, 15, 2)
-    np.testing.assert_allclose(r0, [0.25])
+    # Vehicle 0: 1 is a neighbour; 2 closes in at 0.4 m/s from 1.0 m (0.36 m apart after
+    # the 1.6 s horizon... just out of r_c: not yet); 4 keeps its 0.6 m; 3 is beyond reach.
+    assert out[0][0].shape[0] == 0
+    # Vehicle 1 (at rest): 2 comes from 0.7 m at 0.3 m/s, inside r_c within the horizon.
+    pos1, r1 = out[1]
+    assert pos1.shape == (1, 15, 2)
+    np.testing.assert_allclose(r1, [0.25])
     t = 0.1 * np.arange(1, 16)
-    np.testing.assert_allclose(pos0[0, :, 0], 1.0 - 0.3 * t)  # (17): constant velocity
-    pos3, _ = out[3]  # vehicle 3: 2 is 1.0 m away, 1 is 1.7 m, 0 is 2.0 m
-    np.testing.assert_allclose(pos3[:, 0, 0], [1.0 - 0.03])
-    assert out[1][0].shape[0] == 1  # vehicle 1: 2 (0.7 m); 0 is its neighbour
+    np.testing.assert_allclose(pos1[0, :, 0], 1.0 - 0.3 * t)  # (17): constant velocity
+    # Vehicle 3 (at rest): 2 moves away from it at 0.3 m/s: nothing to avoid.
+    assert out[3][0].shape[0] == 0
 
 
 def _closest_approach(admm: AdmmParams, steps: int = 60) -> float:

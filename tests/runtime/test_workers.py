@@ -15,6 +15,7 @@ from groundstation.control.dmpc import DmpcController
 from groundstation.control.graph import neighbour_sets
 from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.control.problem import uncoordinated_obstacles
+from groundstation.control.types import FlockState
 from groundstation.runtime.workers import ThreadedDmpc, default_controllers
 from sim.flock import step_flock
 from sim.scenario import load_builtin
@@ -65,8 +66,11 @@ def test_threaded_workers_apply_the_inputs_of_the_synchronous_controller(
 ) -> None:
     admm = dataclasses.replace(paper.admm, stop=stop, avoid_uncoordinated=avoid)
     scenario = dataclasses.replace(paper, admm=admm)
-    if avoid:  # the paper's start has mates beyond r_c within Assumption 2's reach
+    if avoid:  # the paper's start, gathering: mates beyond r_c close in on each other
         s = scenario.initial_state
+        gathering = -0.15 * (s.position_m - s.position_m.mean(axis=0))
+        s = FlockState(s.position_m, gathering)
+        scenario = dataclasses.replace(scenario, initial_state=s)
         nbrs = neighbour_sets(s.position_m, scenario.flock.r_comm_m)
         extra = uncoordinated_obstacles(s.position_m, s.velocity_mps, nbrs, scenario.flock)
         assert sum(pos.shape[0] for pos, _ in extra) > 0
