@@ -982,8 +982,11 @@ class Station:
             paused = self._paused and v.status == Status.FLOCKING
             if braking or paused:
                 pose = views[v.vid].telemetry.pose
-                if pose is None:
-                    continue
+                if pose is None or not (
+                    np.isfinite(pose.position_enu_m).all()
+                    and np.isfinite(pose.velocity_enu_mps).all()
+                ):
+                    continue  # the bridge keeps its last setpoint; the pose monitors act
                 if v.stop is None:
                     flock = self.mission.flock
                     v.stop = StopProfile.begin(
