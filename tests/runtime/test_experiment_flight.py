@@ -127,7 +127,8 @@ def _others_fine(summary: FlightSummary, state: dict[str, Any], faulty: str) -> 
     _min_distances(summary)
     for v in summary.vehicles:
         if v.vehicle_id != faulty:
-            assert v.took_off and v.action == "NONE", v
+            events = [(e.vehicle_id, e.kind, e.detail) for e in summary.events]
+            assert v.took_off and v.action == "NONE", (v, events)
             assert _cf(state, v.vehicle_id)["landed"]
 
 
