@@ -32,7 +32,7 @@ from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.control.problem import (
     obstacle_predictions,
     reference_trajectory,
-    with_uncoordinated,
+    vehicle_obstacles,
 )
 from groundstation.control.solver import Backend
 from groundstation.control.types import (
@@ -123,11 +123,15 @@ class DmpcController:
         for i, ctrl in enumerate(self.controllers):
             for msg in ctrl.announce(k, x[i], ref, neighbours[i]):
                 transport.send(msg)
-        obstacles_of = [(obs_pos, obs_r)] * n
-        if self.admm.avoid_uncoordinated:
-            obstacles_of = with_uncoordinated(
-                obs_pos, obs_r, state.position_m, state.velocity_mps, neighbours, flock
-            )
+        obstacles_of = vehicle_obstacles(
+            obs_pos,
+            obs_r,
+            state.position_m,
+            state.velocity_mps,
+            neighbours,
+            flock,
+            avoid_uncoordinated=self.admm.avoid_uncoordinated,
+        )
         for ctrl, inbox, obs in zip(
             self.controllers, self._inboxes(transport), obstacles_of, strict=True
         ):

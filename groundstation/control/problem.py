@@ -741,8 +741,8 @@ def uncoordinated_obstacles(
     rel = position_m[None, :, :] - position_m[:, None, :]  # q_j - q_i
     vel = velocity_mps[None, :, :] - velocity_mps[:, None, :]
     speed2 = np.einsum("ijk,ijk->ij", vel, vel)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        when = np.where(speed2 > 0.0, -np.einsum("ijk,ijk->ij", rel, vel) / speed2, 0.0)
+    approach = -np.einsum("ijk,ijk->ij", rel, vel)
+    when = np.divide(approach, speed2, out=np.zeros_like(speed2), where=speed2 > 0.0)
     when = np.clip(when, 0.0, span)
     closest = np.linalg.norm(rel + vel * when[:, :, None], axis=2)
     gap = np.linalg.norm(rel, axis=2)
@@ -758,16 +758,20 @@ def uncoordinated_obstacles(
     return out
 
 
-def with_uncoordinated(
+def vehicle_obstacles(
     obstacle_position_m: FloatArray,
     obstacle_radius_m: FloatArray,
     position_m: FloatArray,
     velocity_mps: FloatArray,
     neighbours: Sequence[Sequence[int]],
     flock: FlockParams,
+    *,
+    avoid_uncoordinated: bool,
 ) -> list[tuple[FloatArray, FloatArray]]:
-    """The obstacles of each vehicle's P_i: the shared ones, then its
-    :func:`uncoordinated_obstacles`."""
+    """The obstacles of each vehicle's P_i (positions (n_o, H, m), radii): the shared
+    ones (17), then, with ``avoid_uncoordinated``, its :func:`uncoordinated_obstacles`."""
+    if not avoid_uncoordinated:
+        return [(obstacle_position_m, obstacle_radius_m)] * position_m.shape[0]
     return [
         (np.concatenate([obstacle_position_m, pos]), np.concatenate([obstacle_radius_m, r]))
         for pos, r in uncoordinated_obstacles(position_m, velocity_mps, neighbours, flock)

@@ -72,6 +72,7 @@ from groundstation.safety.monitors import (
     InterlockEvent,
     SafetySupervisor,
     VehicleView,
+    pose_finite,
 )
 from groundstation.safety.stop import StopProfile
 
@@ -982,10 +983,7 @@ class Station:
             paused = self._paused and v.status == Status.FLOCKING
             if braking or paused:
                 pose = views[v.vid].telemetry.pose
-                if pose is None or not (
-                    np.isfinite(pose.position_enu_m).all()
-                    and np.isfinite(pose.velocity_enu_mps).all()
-                ):
+                if pose is None or not pose_finite(pose):
                     continue  # the bridge keeps its last setpoint; the pose monitors act
                 if v.stop is None:
                     flock = self.mission.flock

@@ -45,7 +45,7 @@ from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.control.problem import (
     obstacle_predictions,
     reference_trajectory,
-    with_uncoordinated,
+    vehicle_obstacles,
 )
 from groundstation.control.types import FloatArray, Obstacle, Reference
 from groundstation.runtime.transport import Departed, Mailbox, QueueTransport
@@ -452,12 +452,18 @@ class ThreadedDmpc:
             flock.horizon,
             flock.dim,
         )
-        positions = np.array([states[i][: flock.dim] for i in active]).reshape(-1, flock.dim)
+        x = np.array([states[i] for i in active]).reshape(-1, 2 * flock.dim)
+        positions, velocities = x[:, : flock.dim], x[:, flock.dim :]
         local = neighbour_sets(positions, flock.r_comm_m) if active else []
-        obstacles_of = [(obs_pos, obs_r)] * len(active)
-        if self.admm.avoid_uncoordinated and active:
-            velocities = np.array([states[i][flock.dim :] for i in active])
-            obstacles_of = with_uncoordinated(obs_pos, obs_r, positions, velocities, local, flock)
+        obstacles_of = vehicle_obstacles(
+            obs_pos,
+            obs_r,
+            positions,
+            velocities,
+            local,
+            flock,
+            avoid_uncoordinated=self.admm.avoid_uncoordinated,
+        )
         for a, i in enumerate(active):
             nbrs = tuple(active[b] for b in local[a])
             self._boxes[i].put(
@@ -542,6 +548,7 @@ class ThreadedDmpc:
 
 
 __all__ = [
+    "ControllerFactory",
     "ControllerWorker",
     "Decision",
     "FlockStepResult",

@@ -269,7 +269,8 @@ def _fmt_position(p: FloatArray) -> str:
     return f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m"
 
 
-def _pose_finite(pose: Pose) -> bool:
+def pose_finite(pose: Pose) -> bool:
+    """Whether a pose's position, velocity and time are all finite."""
     return bool(
         np.all(np.isfinite(pose.position_enu_m))
         and np.all(np.isfinite(pose.velocity_enu_mps))
@@ -458,7 +459,7 @@ class SafetySupervisor:
         pose_problem = self._pose_problem(now_s, pose, cfg.pose_timeout_s, "timeout")
         if pose_problem is not None:
             add("pose_loss", pose_problem)
-        if self._fence is not None and pose is not None and _pose_finite(pose):
+        if self._fence is not None and pose is not None and pose_finite(pose):
             fence_condition = self._fence_condition(pose)
             if fence_condition is not None:
                 level, action, detail = fence_condition
@@ -484,7 +485,7 @@ class SafetySupervisor:
     def _pose_problem(now_s: float, pose: Pose | None, max_age_s: float, word: str) -> str | None:
         if pose is None:
             return "no pose"
-        if not _pose_finite(pose):
+        if not pose_finite(pose):
             return (
                 f"non-finite pose (position {pose.position_enu_m}, "
                 f"velocity {pose.velocity_enu_mps} m/s)"
@@ -555,7 +556,7 @@ class SafetySupervisor:
                 continue
             tel = view.telemetry
             airborne = view.flying or (tel.armed and not tel.landed)
-            if airborne and tel.pose is not None and _pose_finite(tel.pose):
+            if airborne and tel.pose is not None and pose_finite(tel.pose):
                 ids.append(vehicle_id)
                 positions.append(tel.pose.position_enu_m)
         out = []
@@ -750,7 +751,7 @@ class SafetySupervisor:
             for vehicle_id in self._ids
             if (view := views.get(vehicle_id)) is not None
             and view.telemetry.pose is not None
-            and _pose_finite(view.telemetry.pose)
+            and pose_finite(view.telemetry.pose)
         ]
         out = []
         for i, (a, pa) in enumerate(placed):
@@ -826,4 +827,5 @@ __all__ = [
     "InterlockEvent",
     "SafetySupervisor",
     "VehicleView",
+    "pose_finite",
 ]

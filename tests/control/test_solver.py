@@ -428,9 +428,6 @@ def test_the_flock_working_set_margins_change_the_time_not_the_solution(
     scaled = inputs()
     margins = solver.flock_workspace("daqp", scenario.flock.r_sep_m)
     assert margins._keep_slack == pytest.approx(0.12 * scenario.flock.r_sep_m)
-    monkeypatch.setattr(
-        solver, "flock_workspace", lambda backend, r: QpWorkspace(backend, keep_slack=1e9)
-    )
-    monkeypatch.setattr("groundstation.control.admm.flock_workspace", solver.flock_workspace)
+    monkeypatch.setattr(solver, "KEEP_SLACK_PER_R_SEP", 1e9)  # every row from the start
     every_row = inputs()
     np.testing.assert_allclose(scaled, every_row, atol=1e-8)

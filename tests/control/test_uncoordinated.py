@@ -7,22 +7,15 @@ from dataclasses import replace
 import numpy as np
 
 from groundstation.control.dmpc import DmpcController
-from groundstation.control.model import DoubleIntegrator, assumption2_holds
-from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.control.model import assumption2_holds
+from groundstation.control.params import AdmmParams
 from groundstation.control.problem import uncoordinated_obstacles
 from groundstation.control.types import FlockState, Reference
+from sim.flock import step_flock
+from sim.scenario import load_builtin
 
 # The paper's experiment (Sec. VII): Assumption 2 asks r_c > 1.21 m, r_c is 0.35 m.
-EXPERIMENT = FlockParams(
-    dim=2,
-    sample_time_s=0.1,
-    horizon=15,
-    max_speed_mps=0.3,
-    max_accel_mps2=0.2,
-    r_sep_m=0.25,
-    r_comm_m=0.35,
-    r_obs_m=0.25,
-)
+EXPERIMENT = load_builtin("experiment").flock
 
 
 def test_the_mates_about_to_meet_but_not_neighbours_become_obstacles_at_r_n() -> None:
@@ -45,17 +38,14 @@ def test_the_mates_about_to_meet_but_not_neighbours_become_obstacles_at_r_n() ->
 
 def _closest_approach(admm: AdmmParams, steps: int = 60) -> float:
     """Two vehicles head-on at v̄ from 1.1 m apart, the reference between them."""
-    flock = EXPERIMENT
-    model = DoubleIntegrator(2, flock.sample_time_s)
-    ctrl = DmpcController(flock, admm, 2)
-    q = np.array([[-0.55, 0.0], [0.55, 0.01]])
-    p = np.array([[0.3, 0.0], [-0.3, 0.0]])
+    ctrl = DmpcController(EXPERIMENT, admm, 2)
+    state = FlockState(np.array([[-0.55, 0.0], [0.55, 0.01]]), np.array([[0.3, 0.0], [-0.3, 0.0]]))
     reference = Reference(np.zeros(2), np.zeros(2))
     closest = np.inf
     for _ in range(steps):
-        u = ctrl.step(FlockState(q, p), reference, ()).input_mps2
-        x = np.hstack([q, p]) @ model.a.T + u @ model.b.T
-        q, p = x[:, :2], x[:, 2:]
+        u = ctrl.step(state, reference, ()).input_mps2
+        state = step_flock(state, u, EXPERIMENT.sample_time_s)
+        q = state.position_m
         closest = min(closest, float(np.linalg.norm(q[0] - q[1])))
     return closest
 

@@ -4,19 +4,22 @@ from __future__ import annotations
 
 import copy
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator, Sequence
 from contextlib import closing, contextmanager
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from groundstation.control.admm import LocalController
+from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.log.mcap_log import run_metadata
 from groundstation.missions import Mission, mission_from_mapping
 from groundstation.runtime.compose import make_bridges
 from groundstation.runtime.logsink import LogSink
 from groundstation.runtime.sitl import SitlProcess, free_udp_ports
 from groundstation.runtime.station import FlightSummary, Station
+from groundstation.runtime.workers import ControllerFactory, default_controllers
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -37,6 +40,21 @@ def mission_data(name: str = "sitl-4.toml", *, flock_s: float = 10.0) -> dict[st
             step["duration_s"] = flock_s
     data["mission"]["name"] = "test-" + data["mission"]["name"]
     return data
+
+
+def controllers_as(
+    cls: type[LocalController], vehicles: Collection[int] | None = None
+) -> ControllerFactory:
+    """A controller factory whose controllers of ``vehicles`` (indices; all if None) are
+    ``cls`` instances: a faulty controller injected into the real ones."""
+
+    def controllers(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
+        ctrls = list(default_controllers(flock, admm, n))
+        for i in range(n) if vehicles is None else vehicles:
+            ctrls[i].__class__ = cls
+        return ctrls
+
+    return controllers
 
 
 def make_mission(data: dict[str, Any]) -> Mission:

@@ -4,19 +4,17 @@ no collision, while the station keeps flying the others."""
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
 
 from groundstation.control.admm import LocalController
-from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.runtime.sitl import SitlProcess
 from groundstation.runtime.station import FlightSummary, Station
-from groundstation.runtime.workers import default_controllers
 from groundstation.safety.monitors import Action
-from tests.runtime.conftest import make_mission, mission_data, sitl
+from tests.runtime.conftest import controllers_as, make_mission, mission_data, sitl
 
 pytestmark = pytest.mark.slow
 
@@ -146,21 +144,10 @@ class _RaisesAfter(LocalController):
         return super().solve()
 
 
-def _second_is(cls: type[LocalController]) -> Callable[..., Sequence[LocalController]]:
-    """A controller factory whose controller of v2 (vehicle index 1) is a ``cls``."""
-
-    def controllers(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
-        ctrls = list(default_controllers(flock, admm, n))
-        ctrls[1].__class__ = cls
-        return ctrls
-
-    return controllers
-
-
 def test_a_controller_thread_that_raises_brakes_its_vehicle() -> None:
     data = mission_data(flock_s=9.0)
     _RaisesAfter.calls = 0
-    summary, state, _ = _fly_with_fault(data, None, controllers=_second_is(_RaisesAfter))
+    summary, state, _ = _fly_with_fault(data, None, controllers=controllers_as(_RaisesAfter, [1]))
     _others_flew_and_landed(summary, state)
     assert "controller_failure" in _event_kinds(summary, FAULTY)
     assert _faulty(summary).action == Action.BRAKE.name
@@ -182,7 +169,7 @@ class _Stalls(LocalController):
 def test_a_controller_late_for_a_few_steps_flies_its_vehicle_on_its_last_plan() -> None:
     data = mission_data(flock_s=9.0)
     _Stalls.calls = 0
-    summary, state, _ = _fly_with_fault(data, None, controllers=_second_is(_Stalls))
+    summary, state, _ = _fly_with_fault(data, None, controllers=controllers_as(_Stalls, [1]))
     _others_flew_and_landed(summary, state)
     faulty = _faulty(summary)
     assert _Stalls.calls > 32  # the stall happened, and the controller came back
@@ -201,13 +188,6 @@ class _StallsWhenTold(LocalController):
         if type(self).stalled.is_set():
             threading.Event().wait(0.3)
         return super().solve()
-
-
-def _all_stall(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
-    ctrls = list(default_controllers(flock, admm, n))
-    for c in ctrls:
-        c.__class__ = _StallsWhenTold
-    return ctrls
 
 
 def _xy(snap: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -238,7 +218,8 @@ def test_a_flock_whose_controllers_all_stall_stops_together_in_formation() -> No
             threading.Event().wait(0.1)
 
     try:
-        summary, state, station = _fly_with_fault(data, stall_everyone, controllers=_all_stall)
+        everyone = controllers_as(_StallsWhenTold)
+        summary, state, station = _fly_with_fault(data, stall_everyone, controllers=everyone)
     finally:
         _StallsWhenTold.stalled.clear()
     assert "braking" in seen and "rest" in seen, seen.keys()

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
 
 import numpy as np
 import pytest
@@ -13,12 +12,12 @@ import pytest
 from groundstation.control.admm import LocalController
 from groundstation.control.dmpc import DmpcController
 from groundstation.control.graph import neighbour_sets
-from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.control.problem import uncoordinated_obstacles
 from groundstation.control.types import FlockState
-from groundstation.runtime.workers import ThreadedDmpc, default_controllers
+from groundstation.runtime.workers import ThreadedDmpc
 from sim.flock import step_flock
 from sim.scenario import load_builtin
+from tests.runtime.conftest import controllers_as
 
 
 @pytest.fixture
@@ -82,10 +81,7 @@ class _Raising(LocalController):
         raise RuntimeError("solver exploded")
 
 
-def _one_raises(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
-    ctrls = list(default_controllers(flock, admm, n))
-    ctrls[2].__class__ = _Raising
-    return ctrls
+_one_raises = controllers_as(_Raising, [2])
 
 
 @pytest.mark.parametrize("stop", ["global", "local"])
@@ -133,11 +129,7 @@ class _Slow(LocalController):
         return super().solve()
 
 
-def _slow(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
-    ctrls = list(default_controllers(flock, admm, n))
-    for c in ctrls:
-        c.__class__ = _Slow
-    return ctrls
+_slow = controllers_as(_Slow)
 
 
 def test_near_the_deadline_admm_stops_early_and_every_vehicle_still_gets_its_input(paper) -> None:
@@ -179,10 +171,7 @@ class _StallsOnce(LocalController):
         return super().solve()
 
 
-def _third_stalls_once(flock: FlockParams, admm: AdmmParams, n: int) -> Sequence[LocalController]:
-    ctrls = list(default_controllers(flock, admm, n))
-    ctrls[2].__class__ = _StallsOnce
-    return ctrls
+_third_stalls_once = controllers_as(_StallsOnce, [2])
 
 
 def test_a_worker_that_fell_behind_skips_the_steps_that_are_over(paper) -> None:
