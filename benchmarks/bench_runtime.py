@@ -32,7 +32,7 @@ from groundstation.runtime.sitl import SitlProcess, free_udp_ports
 from groundstation.runtime.station import Station
 
 
-def _mission(vehicles: int, minutes: float):  # type: ignore[no-untyped-def]
+def _mission(vehicles: int, minutes: float, processes: int = 0):  # type: ignore[no-untyped-def]
     entry = resources.files("groundstation").joinpath("builtin_missions", "sitl-10.toml")
     data = tomllib.loads(entry.read_text())
     data["vehicles"] = data["vehicles"][:vehicles]
@@ -47,6 +47,7 @@ def _mission(vehicles: int, minutes: float):  # type: ignore[no-untyped-def]
         "velocity_mps": [0.5, 0.0],
         "waypoints_m": [[x0 + 15.0 * (i % 2 == 0), y0] for i in range(legs)],
     }
+    data["mission"]["controller_processes"] = processes
     for step in data["sequence"]:
         if step["action"] == "flock":
             step["duration_s"] = minutes * 60.0
@@ -63,9 +64,15 @@ def main() -> None:
         help="the plain absolute schedule, not phase-locked to the poses",
     )
     ap.add_argument("--no-pin", action="store_true", help="let the station's threads use every CPU")
+    ap.add_argument(
+        "--processes",
+        type=int,
+        default=0,
+        help="processes running the controllers (mission.controller_processes; 0: one per CPU)",
+    )
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_runtime.json"))
     args = ap.parse_args()
-    mission = _mission(args.vehicles, args.minutes)
+    mission = _mission(args.vehicles, args.minutes, args.processes)
     start = time.time()
     with SitlProcess(mission, extra_args=["--ready-after", "1.0"]):
         station = Station(
@@ -81,6 +88,7 @@ def main() -> None:
     result = {
         "machine": machine(),
         "vehicles": args.vehicles,
+        "controller_processes": station.controller_processes,
         "control_period_s": mission.flock.sample_time_s,
         **flight_figures(s),
         "max_setpoint_gap_s": max(gaps.values()),
@@ -89,6 +97,7 @@ def main() -> None:
     }
     rows = [
         ("vehicles", f"{args.vehicles}"),
+        ("controller processes", f"{station.controller_processes}"),
         ("flocking", f"{s.flock_s:.0f} s, {s.cycles} cycles"),
         *timing_rows(s),
         ("longest setpoint gap", f"{1e3 * max(gaps.values()):.0f} ms"),

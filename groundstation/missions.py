@@ -8,7 +8,8 @@ a fence that does not contain the start positions is a
 
     [mission]        name (str), pose_source ("mavlink"), setpoint_rate_hz (>= 10),
                      connect_timeout_s, ready_timeout_s, command_timeout_s,
-                     altitude_gain (1/s, vertical hold)
+                     altitude_gain (1/s, vertical hold), controller_processes
+                     (0: one per CPU)
     [flock]          FlockParams by name (dim must be 2: the flock flies in the
                      horizontal plane at the takeoff altitude); sample_time_s is the
                      control period
@@ -102,6 +103,9 @@ class MissionSettings:
         command_timeout_s: Per command (mode, arm, takeoff) including retries.
         altitude_gain: Vertical velocity per metre of altitude error (1/s).
         takeoff_tolerance_m: A vehicle has taken off when this close to the altitude.
+        controller_processes: Processes that run the controller workers, the station's
+            included (vehicle i in process i mod this); 0: one per CPU the station may
+            use, at most one per vehicle (:mod:`groundstation.runtime.shards`).
     """
 
     name: str = "mission"
@@ -112,6 +116,7 @@ class MissionSettings:
     command_timeout_s: float = 5.0
     altitude_gain: float = 1.0
     takeoff_tolerance_m: float = 0.15
+    controller_processes: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -393,6 +398,7 @@ _SETTINGS_RULES = {
     "command_timeout_s": (lambda v: v > 0.0, "must be > 0"),
     "altitude_gain": (lambda v: v > 0.0, "must be > 0"),
     "takeoff_tolerance_m": (lambda v: v > 0.0, "must be > 0"),
+    "controller_processes": (lambda v: 0 <= v <= 64, "must be in [0, 64] (0: one per CPU)"),
 }
 
 

@@ -87,6 +87,11 @@ def test_wrong_types_and_impossible_values_are_refused() -> None:
     data["mission"]["setpoint_rate_hz"] = 2.0
     _refused(data, "mission.setpoint_rate_hz", "[10, 200]")
     data = _example()
+    data["mission"]["controller_processes"] = -1
+    _refused(data, "mission.controller_processes", "[0, 64]")
+    data["mission"]["controller_processes"] = 2.0
+    _refused(data, "mission.controller_processes", "integer")
+    data = _example()
     data["flock"]["dim"] = 3
     _refused(data, "flock.dim", "2")
 

@@ -57,6 +57,7 @@ from groundstation.errors import GroundStationError
 from groundstation.missions import ACTIONS, Mission, ReferencePlan
 from groundstation.runtime.compose import obstacle_body_id
 from groundstation.runtime.logsink import LogSink
+from groundstation.runtime.shards import controller_processes
 from groundstation.runtime.snapshot import StationSnapshot, VehicleSnapshot
 from groundstation.runtime.workers import (
     ControllerFactory,
@@ -322,6 +323,8 @@ class Station:
         _, alpha = admm_adjustments(mission.flock, mission.admm)
         self.separation_floor_m = mission.flock.r_sep_m - float(alpha)
         self._dmpc: ThreadedDmpc | None = None
+        self.controller_processes = 1
+        """Processes that ran the controller workers (the station's included)."""
         self._t0 = clock()
         self._cycle_k = 0
         self._lateness: list[float] = []
@@ -357,12 +360,40 @@ class Station:
 
     def fly(self) -> FlightSummary:
         """Run the mission sequence; always ends with every airborne vehicle landing."""
+        allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
         affinity = _pin_to_one_cpu() if self._pin_cpu else None
         try:
+            if any(step.action == "flock" for step in self.mission.sequence):
+                # Before connecting: controller processes start while the vehicles do.
+                self._dmpc = self._start_controllers(allowed, pinned=affinity is not None)
             return self._fly()
         finally:
             if affinity is not None:
                 os.sched_setaffinity(0, affinity)
+
+    def _start_controllers(self, allowed: Sequence[int], *, pinned: bool) -> ThreadedDmpc:
+        """The flock controller: its workers in this process and, if the mission and
+        the CPUs allow, in child processes (one per CPU, on the CPUs this one is not
+        pinned to)."""
+        n = len(self._vehicles)
+        custom = self._controllers is not default_controllers or self._clock is not time.monotonic
+        wanted = self.mission.settings.controller_processes
+        processes = 1 if custom else controller_processes(wanted, n, max(len(allowed), 1))
+        mine = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+        others = [c for c in allowed if c not in mine] if pinned else []
+        dmpc = ThreadedDmpc(
+            self.mission.flock,
+            self.mission.admm,
+            n,
+            clock=self._clock,
+            controllers=self._controllers,
+            processes=processes,
+            cpus=others or None,
+        )
+        if processes > 1:
+            self._progress(f"controllers in {processes} processes ({n} vehicles)")
+        self.controller_processes = processes
+        return dmpc
 
     def _fly(self) -> FlightSummary:
         completed, reason = False, ""
@@ -652,14 +683,12 @@ class Station:
         self._progress(f"all {len(self._vehicles)} vehicles at {altitude_m:g} m")
 
     def _flock(self, duration_s: float) -> None:
-        flock = self.mission.flock
-        self._dmpc = ThreadedDmpc(
-            flock,
-            self.mission.admm,
-            len(self._vehicles),
-            clock=self._clock,
-            controllers=self._controllers,
-        )
+        if self._dmpc is None:
+            self._dmpc = self._start_controllers([], pinned=False)
+        else:  # a fresh start for every flocking step, as a new controller would have
+            self._dmpc.reset()
+        if self._dmpc.fallback_reason:
+            self._progress(f"warning: {self._dmpc.fallback_reason}; those controllers run here")
         self._flock_start = self._clock()
         end = self._flock_start + duration_s
         if self._interactive:  # until the operator moves on

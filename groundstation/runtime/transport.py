@@ -12,9 +12,18 @@ import queue
 import time
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from groundstation.control.admm import Message
+
+
+class Inbox(Protocol):
+    """Where messages for one worker (or the coordinator) are delivered: a
+    :class:`Mailbox` in this process, or the pipe to the process that holds it
+    (:mod:`groundstation.runtime.shards`)."""
+
+    def put(self, message: object) -> None:
+        """Deliver ``message`` (any thread); never blocks on the receiver."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,17 +107,22 @@ class Mailbox:
                 sender = int(getattr(msg, "sender", -1))
                 if sender in wanted and sender not in got:
                     got[sender] = msg
-            elif keep(msg):
+                    continue
+            if keep(msg):  # a later phase's (or a second message of one sender)
                 later.append(msg)
         self._held = later + pending
         return [got[s] for s in sorted(got)]
 
 
 class QueueTransport:
-    """Carries ADMM messages between worker threads, one mailbox per vehicle index."""
+    """Carries ADMM messages between worker threads, one mailbox per vehicle index.
 
-    def __init__(self, mailboxes: Mapping[int, Mailbox]) -> None:
-        self._boxes = dict(mailboxes)
+    ``mailboxes`` is used as given, not copied: its owner may move a vehicle's inbox
+    (a worker taken back from a controller process that failed to start).
+    """
+
+    def __init__(self, mailboxes: Mapping[int, Inbox]) -> None:
+        self._boxes = mailboxes
         self.sent = 0
 
     def send(self, message: Message | Departed) -> None:
@@ -119,4 +133,4 @@ class QueueTransport:
             self.sent += 1
 
 
-__all__ = ["Departed", "Mailbox", "QueueTransport"]
+__all__ = ["Departed", "Inbox", "Mailbox", "QueueTransport"]

@@ -25,7 +25,7 @@ from __future__ import annotations
 import threading
 import time
 import traceback
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,7 +48,8 @@ from groundstation.control.problem import (
     vehicle_obstacles,
 )
 from groundstation.control.types import FloatArray, Obstacle, Reference
-from groundstation.runtime.transport import Departed, Mailbox, QueueTransport
+from groundstation.runtime.shards import COORDINATOR, ControllerProcess
+from groundstation.runtime.transport import Departed, Inbox, Mailbox, QueueTransport
 
 # --------------------------------------------------------------------------- messages
 
@@ -127,8 +128,14 @@ class WorkerResult:
 
 
 @dataclass(frozen=True, slots=True)
-class _Shutdown:
+class Shutdown:
     """Ask a worker to end its thread."""
+
+
+@dataclass(frozen=True, slots=True)
+class Reset:
+    """Ask a worker to forget its plans, multipliers and warm starts (a new flocking
+    phase after a pause in control)."""
 
 
 # --------------------------------------------------------------------------- worker
@@ -151,7 +158,7 @@ class ControllerWorker:
         controller: LocalController,
         mailbox: Mailbox,
         transport: QueueTransport,
-        coordinator: Mailbox,
+        coordinator: Inbox,
         max_iterations: int,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -186,8 +193,11 @@ class ControllerWorker:
         early: list[object] = []  # neighbours' messages of a step whose command is not in
         while True:
             msg = self._box.get(self._clock() + 3600.0)
-            if isinstance(msg, _Shutdown):
+            if isinstance(msg, Shutdown):
                 return
+            if isinstance(msg, Reset):
+                self._ctrl.reset()
+                continue
             if not isinstance(msg, StepCommand):
                 # A neighbour that got its command first may already have announced the
                 # next step: keep that for it; drop what belongs to a step that is over.
@@ -303,7 +313,7 @@ def _after(k: int, phase: int) -> Callable[[object], bool]:
 
 def _later(msg: object, k: int, phase: int) -> bool:
     """Whether ``msg`` belongs after phase ``phase`` of step k and must be kept."""
-    if isinstance(msg, StepCommand | _Shutdown):
+    if isinstance(msg, StepCommand | Shutdown | Reset):
         return True
     mk = getattr(msg, "k", None)
     if mk is None:
@@ -363,6 +373,8 @@ class FlockStepResult:
     vehicle_iterations: Mapping[int, int]
 
 
+_PROCESS_ENDED = "RuntimeError: the controller process of this vehicle ended"
+
 ControllerFactory = Callable[[FlockParams, AdmmParams, int], Sequence[LocalController]]
 
 
@@ -374,12 +386,24 @@ def default_controllers(flock: FlockParams, admm: AdmmParams, n: int) -> Sequenc
 class ThreadedDmpc:
     """DMPC-ADMM over worker threads: the runtime's flock controller.
 
+    With ``processes`` > 1 the workers are spread over this process and
+    ``processes`` - 1 child processes (:mod:`groundstation.runtime.shards`), vehicle i
+    in process i mod ``processes``: the same workers and messages, each process with
+    its own interpreter lock, so the local problems of one ADMM iteration are solved on
+    as many CPUs. A child that fails to start within ``start_timeout_s`` is replaced by
+    threads here (``fallback_reason`` says why).
+
     Args:
         flock: Model, limits and radii.
         admm: ADMM settings.
         n_vehicles: Number of vehicles (worker i controls vehicle i).
-        clock: Station monotonic clock.
-        controllers: Builds the local controllers (tests inject faulty ones).
+        clock: Station monotonic clock (must be ``time.monotonic`` with processes:
+            deadlines cross process boundaries).
+        controllers: Builds the local controllers (tests inject faulty ones; threads
+            only).
+        processes: Processes that run workers, this one included.
+        cpus: The CPUs the children may use, one each in turn (None: any).
+        start_timeout_s: How long the first step waits for the children to be ready.
     """
 
     def __init__(
@@ -390,35 +414,132 @@ class ThreadedDmpc:
         *,
         clock: Callable[[], float] = time.monotonic,
         controllers: ControllerFactory = default_controllers,
+        processes: int = 1,
+        cpus: Sequence[int] | None = None,
+        start_timeout_s: float = 60.0,
     ) -> None:
+        if processes > 1 and (
+            controllers is not default_controllers or clock is not time.monotonic
+        ):
+            raise ValueError("controller processes need the default controllers and time.monotonic")
         self.flock = flock
         self.admm = admm
         self._clock = clock
         self._model = DoubleIntegrator(flock.dim, flock.sample_time_s)
+        self._n = n_vehicles
         self._coordinator = Mailbox(clock)
-        self._boxes = {i: Mailbox(clock) for i in range(n_vehicles)}
-        transport = QueueTransport(self._boxes)
-        self._workers = [
-            ControllerWorker(
-                c, self._boxes[c.vehicle], transport, self._coordinator, admm.max_iterations, clock
+        self._children = [
+            ControllerProcess(
+                flock,
+                admm,
+                n_vehicles,
+                range(p, n_vehicles, processes),
+                cpus[(p - 1) % len(cpus)] if cpus else None,
             )
-            for c in controllers(flock, admm, n_vehicles)
+            for p in range(1, min(processes, n_vehicles))
         ]
-        for w in self._workers:
-            w.start()
+        remote = {i for c in self._children for i in c.vehicles}
+        self._local_boxes = {i: Mailbox(clock) for i in range(n_vehicles) if i not in remote}
+        self._boxes: dict[int, Inbox] = dict(self._local_boxes)
+        for child in self._children:
+            self._boxes.update((i, child.inbox(i)) for i in child.vehicles)
+        self._transport = QueueTransport(self._boxes)
+        self._workers: list[ControllerWorker] = []
+        self._start_workers(controllers(flock, admm, n_vehicles), exclude=remote)
+        self._start_timeout_s = start_timeout_s
+        self._waiting = list(self._children)  # children whose readiness is unconfirmed
+        self.fallback_reason: str | None = None
+        """Why some workers run as threads here instead of in their child process."""
         self._k = 0
+        self._current_k = -1  # the step under way (read by the children's reader threads)
+        self._closing = False
+
+    def _start_workers(
+        self, controllers: Sequence[LocalController], exclude: Collection[int]
+    ) -> None:
+        for c in controllers:
+            if c.vehicle in exclude:
+                continue
+            box = self._local_boxes.setdefault(c.vehicle, Mailbox(self._clock))
+            self._boxes[c.vehicle] = box
+            w = ControllerWorker(
+                c, box, self._transport, self._coordinator, self.admm.max_iterations, self._clock
+            )
+            w.start()
+            self._workers.append(w)
+
+    def _deliver(self, destination: int, message: object) -> None:
+        """Route what a child sent: to the coordinator, a worker here, or another child."""
+        box = self._coordinator if destination == COORDINATOR else self._boxes.get(destination)
+        if box is not None:
+            box.put(message)
+
+    def _ensure_started(self) -> None:
+        """Wait for children not yet confirmed; run the workers of failed ones here."""
+        waiting, self._waiting = self._waiting, []
+        failed: list[ControllerProcess] = []
+        for child in waiting:
+            if not child.wait_ready(self._start_timeout_s, self._deliver, self._child_ended):
+                failed.append(child)
+        if failed:
+            self._children = [c for c in self._children if c not in failed]
+            self.fallback_reason = "; ".join(
+                f"controller process for vehicles {list(c.vehicles)} failed: {c.error}"
+                for c in failed
+            )
+            vehicles = {i for c in failed for i in c.vehicles}
+            every = default_controllers(self.flock, self.admm, self._n)
+            self._start_workers([c for c in every if c.vehicle in vehicles], exclude=())
+
+    def _child_ended(self, child: ControllerProcess) -> None:
+        """A child's pipe closed (it crashed, or was closed): nobody waits for its vehicles.
+
+        Its vehicles' workers are reported to the coordinator as failed in the step under
+        way, and every other worker hears that they have departed; later steps report
+        them failed at once (:meth:`step`).
+        """
+        if self._closing:
+            return
+        k = self._current_k
+        now = self._clock()
+        for j in child.vehicles:
+            self._coordinator.put(WorkerResult(j, k, None, 0, _PROCESS_ENDED, now))
+            for i, box in self._boxes.items():
+                if i not in child.vehicles:
+                    box.put(Departed(j, i, k))
+
+    @property
+    def process_ids(self) -> dict[int, int | None]:
+        """Vehicle index → process id of a child running its worker (the others run here)."""
+        return {i: c.pid for c in self._children for i in c.vehicles}
 
     @property
     def skipped(self) -> dict[int, int]:
-        """Vehicle → steps its worker skipped because their deadline had passed."""
+        """Vehicle → steps its worker skipped because their deadline had passed (the
+        workers in this process)."""
         return {w.vehicle: w.skipped for w in self._workers}
 
-    def close(self) -> None:
-        """End every worker thread."""
+    def reset(self) -> None:
+        """Every worker forgets its plans, multipliers and warm starts before its next step."""
+        self._ensure_started()
         for box in self._boxes.values():
-            box.put(_Shutdown())
+            box.put(Reset())
+
+    def kill_process_of(self, vehicle: int) -> None:
+        """End the child process that runs ``vehicle``'s worker at once (fault tests)."""
+        for c in self._children:
+            if vehicle in c.vehicles:
+                c.kill()
+
+    def close(self) -> None:
+        """End every worker thread and child process."""
+        self._closing = True
+        for box in self._local_boxes.values():
+            box.put(Shutdown())
         for w in self._workers:
             w.join(2.0)
+        for c in self._children:
+            c.close()
 
     def step(
         self,
@@ -434,9 +555,14 @@ class ThreadedDmpc:
         ``on_result`` is called (on this thread) with each worker's result as soon as it
         is in, so a late worker holds back only its own vehicle's setpoint.
         """
+        self._ensure_started()
         start = self._clock()
         k = self._k
         self._k += 1
+        self._current_k = k
+        ended = {i for c in self._children if not c.alive for i in c.vehicles} & states.keys()
+        if ended:  # their workers are gone: they fail at once and hold nobody back
+            states = {i: s for i, s in states.items() if i not in ended}
         # ADMM is an anytime algorithm: rather than lose a step to the deadline, stop
         # iterating while the result can still arrive in time (the last iteration took
         # as long as the next will), and let workers give up on a silent neighbour a
@@ -473,7 +599,7 @@ class ThreadedDmpc:
             )
 
         iterations = 0
-        finished: dict[int, WorkerResult] = {}
+        finished = {i: WorkerResult(i, k, None, 0, _PROCESS_ENDED, start) for i in ended}
         running = set(active)  # workers whose result is still to come
         iterating = set(active)  # workers that still iterate
         neighbours = {i: {active[b] for b in local[a]} for a, i in enumerate(active)}
@@ -552,7 +678,9 @@ __all__ = [
     "ControllerWorker",
     "Decision",
     "FlockStepResult",
+    "Reset",
     "ResidualReport",
+    "Shutdown",
     "StepCommand",
     "ThreadedDmpc",
     "WorkerResult",

@@ -3,6 +3,7 @@ as a separate process over UDP, as an operator would test before a flight."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -54,9 +55,12 @@ def test_ten_vehicles_take_off_flock_past_the_obstacle_and_land(tmp_path: Path) 
     data["reference"]["velocity_mps"] = [0.8, 0.0]
     mission = make_mission(data)
     with sitl(mission) as proc:
-        _, summary = fly(mission, tmp_path / "flight.mcap")
+        station, summary = fly(mission, tmp_path / "flight.mcap")
         state = proc.state()
     _check_flight(summary, state, 10)
+    # The default (mission.controller_processes = 0): one controller process per CPU.
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    assert station.controller_processes == min(cpus, 10)
     log = read_flight_log(tmp_path / "flight.mcap")
     assert log.position_m.shape[1] == 10
     assert np.count_nonzero(log.iterations >= 1) >= 0.8 * 14.0 / mission.flock.sample_time_s

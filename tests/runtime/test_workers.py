@@ -25,10 +25,10 @@ def paper():
     return load_builtin("paper")
 
 
-def _run_both(scenario, steps: int):
+def _run_both(scenario, steps: int, processes: int = 1):
     n = scenario.initial_state.n
     ref = DmpcController(scenario.flock, scenario.admm, n)
-    threaded = ThreadedDmpc(scenario.flock, scenario.admm, n)
+    threaded = ThreadedDmpc(scenario.flock, scenario.admm, n, processes=processes)
     local_stops = 0
     try:
         state = scenario.initial_state
@@ -74,6 +74,14 @@ def test_threaded_workers_apply_the_inputs_of_the_synchronous_controller(
         extra = uncoordinated_obstacles(s.position_m, s.velocity_mps, nbrs, scenario.flock)
         assert sum(pos.shape[0] for pos, _ in extra) > 0
     assert _run_both(scenario, steps=12) < 1e-9
+
+
+@pytest.mark.parametrize("processes", [2, 3])
+def test_workers_in_child_processes_apply_the_inputs_of_the_synchronous_controller(
+    paper, processes
+) -> None:
+    # Three processes: messages between the two children go through the station.
+    assert _run_both(paper, steps=8, processes=processes) < 1e-9
 
 
 class _Raising(LocalController):
