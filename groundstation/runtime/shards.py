@@ -39,18 +39,20 @@ _CLOSE = -2
 """Destination of the station's request that the child end."""
 _INIT = -3
 """Destination of the start-up message: (flock, admm, n, vehicles, cpu)."""
+BATCH = -4
+"""Destination of a list of ``(destination, message)`` sent in one write."""
 
 
 class PipeInbox:
     """The inbox of ``destination`` in another process: ``put`` sends it down the pipe."""
 
     def __init__(self, link: PipeLink, destination: int) -> None:
-        self._link = link
-        self._destination = destination
+        self.link = link
+        self.destination = destination
 
     def put(self, message: object) -> None:
         """Send ``message``; dropped if the other process is gone."""
-        self._link.send(self._destination, message)
+        self.link.send(self.destination, message)
 
 
 class PipeLink:
@@ -70,6 +72,13 @@ class PipeLink:
                 self._conn.send((destination, message))
             except (OSError, EOFError, ValueError):
                 self.open = False
+
+    def send_batch(self, items: list[tuple[int, object]]) -> None:
+        """Send several ``(destination, message)`` in one write."""
+        if len(items) == 1:
+            self.send(*items[0])
+        elif items:
+            self.send(BATCH, items)
 
     def receive(self) -> tuple[int, Any] | None:
         """The next ``(destination, message)``, or None once the pipe is closed."""
@@ -131,9 +140,10 @@ def _serve(link: PipeLink) -> None:
         destination, message = got
         if destination == _CLOSE:
             break
-        box = boxes.get(destination)
-        if box is not None:
-            box.put(message)
+        for d, m in message if destination == BATCH else ((destination, message),):
+            box = boxes.get(d)
+            if box is not None:
+                box.put(m)
     for box in boxes.values():
         box.put(Shutdown())
     for w in workers:
@@ -275,6 +285,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 __all__ = [
+    "BATCH",
     "COORDINATOR",
     "ControllerProcess",
     "PipeInbox",

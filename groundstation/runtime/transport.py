@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import queue
 import time
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -114,6 +114,29 @@ class Mailbox:
         return [got[s] for s in sorted(got)]
 
 
+def put_all(boxes: Mapping[int, Inbox], items: Iterable[tuple[int, object]]) -> int:
+    """Deliver each ``(receiver, message)`` to ``boxes[receiver]`` (dropped if none);
+    the messages for one pipe to another process go as one write, before those for
+    this process. Returns how many were delivered."""
+    from groundstation.runtime.shards import PipeInbox, PipeLink
+
+    batches: dict[int, tuple[PipeLink, list[tuple[int, object]]]] = {}
+    here: list[tuple[Inbox, object]] = []
+    for receiver, message in items:
+        box = boxes.get(receiver)
+        if box is None:
+            continue
+        if isinstance(box, PipeInbox):
+            batches.setdefault(id(box.link), (box.link, []))[1].append((box.destination, message))
+        else:
+            here.append((box, message))
+    for link, batch in batches.values():  # first, so that the other processes start
+        link.send_batch(batch)
+    for box, message in here:
+        box.put(message)
+    return len(here) + sum(len(b) for _, b in batches.values())
+
+
 class QueueTransport:
     """Carries ADMM messages between worker threads, one mailbox per vehicle index.
 
@@ -132,5 +155,9 @@ class QueueTransport:
             box.put(message)
             self.sent += 1
 
+    def send_all(self, messages: Iterable[Message | Departed]) -> None:
+        """Deliver ``messages``; those for one other process go as one write."""
+        self.sent += put_all(self._boxes, ((m.receiver, m) for m in messages))
 
-__all__ = ["Departed", "Inbox", "Mailbox", "QueueTransport"]
+
+__all__ = ["Departed", "Inbox", "Mailbox", "QueueTransport", "put_all"]

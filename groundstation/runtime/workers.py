@@ -48,8 +48,8 @@ from groundstation.control.problem import (
     vehicle_obstacles,
 )
 from groundstation.control.types import FloatArray, Obstacle, Reference
-from groundstation.runtime.shards import COORDINATOR, ControllerProcess
-from groundstation.runtime.transport import Departed, Inbox, Mailbox, QueueTransport
+from groundstation.runtime.shards import BATCH, COORDINATOR, ControllerProcess
+from groundstation.runtime.transport import Departed, Inbox, Mailbox, QueueTransport, put_all
 
 # --------------------------------------------------------------------------- messages
 
@@ -231,8 +231,7 @@ class ControllerWorker:
 
     def _step(self, cmd: StepCommand) -> tuple[LocalResult, int]:
         ctrl, k, deadline = self._ctrl, cmd.k, cmd.deadline_s
-        for ann in ctrl.announce(k, cmd.state, cmd.reference_traj, cmd.neighbours):
-            self._transport.send(ann)
+        self._transport.send_all(ctrl.announce(k, cmd.state, cmd.reference_traj, cmd.neighbours))
         anns = self._box.collect(
             lambda m: isinstance(m, StateAnnouncement) and m.k == k,
             lambda m: _later(m, k, 0),
@@ -245,8 +244,7 @@ class ControllerWorker:
         iterations = 0
         for it in range(1, self._cap + 1):
             iterations = it
-            for plan in ctrl.solve():  # (22)
-                self._transport.send(plan)
+            self._transport.send_all(ctrl.solve())  # (22)
             plans = self._box.collect(
                 _of(PlanMessage, k, it),
                 _after(k, 3 * it - 2),
@@ -254,8 +252,7 @@ class ControllerWorker:
                 deadline,
                 k,
             )
-            for z in ctrl.average(plans):  # (23)
-                self._transport.send(z)
+            self._transport.send_all(ctrl.average(plans))  # (23)
             zs = self._box.collect(
                 _of(ConsensusMessage, k, it),
                 _after(k, 3 * it - 1),
@@ -470,6 +467,10 @@ class ThreadedDmpc:
 
     def _deliver(self, destination: int, message: object) -> None:
         """Route what a child sent: to the coordinator, a worker here, or another child."""
+        if destination == BATCH:
+            for d, m in message:  # type: ignore[attr-defined]
+                self._deliver(d, m)
+            return
         box = self._coordinator if destination == COORDINATOR else self._boxes.get(destination)
         if box is not None:
             box.put(message)
@@ -590,13 +591,21 @@ class ThreadedDmpc:
             flock,
             avoid_uncoordinated=self.admm.avoid_uncoordinated,
         )
-        for a, i in enumerate(active):
-            nbrs = tuple(active[b] for b in local[a])
-            self._boxes[i].put(
+        commands = [
+            (
+                i,
                 StepCommand(
-                    k, np.asarray(states[i], float), ref, nbrs, *obstacles_of[a], worker_deadline
-                )
+                    k,
+                    np.asarray(states[i], float),
+                    ref,
+                    tuple(active[b] for b in local[a]),
+                    *obstacles_of[a],
+                    worker_deadline,
+                ),
             )
+            for a, i in enumerate(active)
+        ]
+        put_all(self._boxes, commands)
 
         iterations = 0
         finished = {i: WorkerResult(i, k, None, 0, _PROCESS_ENDED, start) for i in ended}
@@ -639,9 +648,13 @@ class ThreadedDmpc:
                     self.admm.stop, self.admm.epsilon, reporting, last, neighbours
                 )
             )
-            for r in sorted(reporting):
-                gone = tuple(sorted(neighbours[r] & stopped))
-                self._boxes[r].put(Decision(k, it, r in stopped, gone))
+            put_all(
+                self._boxes,
+                (
+                    (r, Decision(k, it, r in stopped, tuple(sorted(neighbours[r] & stopped))))
+                    for r in sorted(reporting)
+                ),
+            )
             iterating -= stopped
             if not iterating:
                 break
