@@ -45,6 +45,7 @@ def flight_figures(s: FlightSummary) -> dict[str, Any]:
     """The timing and safety figures of a flight, for the JSON result."""
     return {
         "completed": s.completed,
+        "controller_processes": s.controller_processes,
         "flock_s": s.flock_s,
         "cycles": s.cycles,
         "missed_deadlines": s.missed_deadlines,
@@ -60,6 +61,7 @@ def flight_figures(s: FlightSummary) -> dict[str, Any]:
 def timing_rows(s: FlightSummary) -> list[tuple[str, str]]:
     """The table rows every flight benchmark prints."""
     return [
+        ("controller processes", f"{s.controller_processes}"),
         ("missed deadlines", f"{s.missed_deadlines}"),
         ("lateness p50 / p99 / max", "{:.1f} / {:.1f} / {:.1f} ms".format(*s.lateness_ms)),
         ("DMPC step p50 / p99 / max", "{:.1f} / {:.1f} / {:.1f} ms".format(*s.compute_ms)),

@@ -39,10 +39,13 @@ from groundstation.runtime.station import FlightSummary, Station  # noqa: E402
 SPACING_M = 0.35
 
 
-def experiment_mission(crazyflies: int, seconds: float, *, avoid: bool = True) -> Mission:
+def experiment_mission(
+    crazyflies: int, seconds: float, *, avoid: bool = True, processes: int = 0
+) -> Mission:
     """``examples/experiment-cf.toml`` with ``crazyflies`` vehicles on free ports."""
     data: dict[str, Any] = tomllib.loads((ROOT / "examples" / "experiment-cf.toml").read_text())
     data["admm"]["avoid_uncoordinated"] = avoid
+    data["mission"]["controller_processes"] = processes
     vehicles = data["vehicles"]
     if crazyflies > len(vehicles):  # all on one grid, r_c apart, from the first's start
         x0, y0 = vehicles[0]["start_m"]
@@ -107,10 +110,18 @@ def main() -> None:
         help="admm.avoid_uncoordinated = false (the paper's controller: mates beyond r_c unseen)",
     )
     ap.add_argument(
+        "--processes",
+        type=int,
+        default=0,
+        help="processes running the controllers (mission.controller_processes; 0: one per CPU)",
+    )
+    ap.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_experiment.json"
     )
     args = ap.parse_args()
-    mission = experiment_mission(args.crazyflies, args.seconds, avoid=not args.no_avoid)
+    mission = experiment_mission(
+        args.crazyflies, args.seconds, avoid=not args.no_avoid, processes=args.processes
+    )
     start = time.time()
     s = fly(mission, pin_cpu=not args.no_pin)
     result = {

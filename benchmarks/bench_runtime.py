@@ -88,7 +88,6 @@ def main() -> None:
     result = {
         "machine": machine(),
         "vehicles": args.vehicles,
-        "controller_processes": station.controller_processes,
         "control_period_s": mission.flock.sample_time_s,
         **flight_figures(s),
         "max_setpoint_gap_s": max(gaps.values()),
@@ -97,7 +96,6 @@ def main() -> None:
     }
     rows = [
         ("vehicles", f"{args.vehicles}"),
-        ("controller processes", f"{station.controller_processes}"),
         ("flocking", f"{s.flock_s:.0f} s, {s.cycles} cycles"),
         *timing_rows(s),
         ("longest setpoint gap", f"{1e3 * max(gaps.values()):.0f} ms"),

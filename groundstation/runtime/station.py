@@ -163,6 +163,8 @@ class FlightSummary:
         events: Every interlock event.
         log_path: The flight log, or "".
         log_error: The log thread's first error, or None.
+        controller_processes: Processes that ran the controller workers (the
+            station's included).
     """
 
     mission: str
@@ -183,6 +185,7 @@ class FlightSummary:
     events: tuple[InterlockEvent, ...]
     log_path: str
     log_error: str | None
+    controller_processes: int = 1
 
 
 POSE_GUARD_S = 0.004
@@ -1305,6 +1308,7 @@ class Station:
             events=self.supervisor.events(),
             log_path=str(self._log.path) if self._log is not None else "",
             log_error=self._log.error if self._log is not None else None,
+            controller_processes=self.controller_processes,
         )
 
     def _shutdown(self) -> None:
