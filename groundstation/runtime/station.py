@@ -192,9 +192,17 @@ POSE_GUARD_S = 0.004
 """How long after the expected arrival of the flock's poses a phase-locked cycle starts:
 room for the bridges' threads to take in a burst of poses and for stream jitter."""
 
+MOCAP_POSE_GUARD_S = 0.0015
+"""The same for a mocap source: every body's pose comes from one frame, published
+together by one thread, so only the frame's jitter needs room."""
+
 
 def next_cycle_start(
-    deadline_s: float, end_s: float, period_s: float, newest_pose_s: float | None = None
+    deadline_s: float,
+    end_s: float,
+    period_s: float,
+    newest_pose_s: float | None = None,
+    guard_s: float = POSE_GUARD_S,
 ) -> float:
     """When the next cycle starts: the absolute schedule, phase-locked to the poses.
 
@@ -204,17 +212,18 @@ def next_cycle_start(
     long would run late again with ever less time, until the whole flock is late.
 
     With ``newest_pose_s``, the arrival of the newest pose the cycle used, the next cycle
-    starts :data:`POSE_GUARD_S` after the arrival one period later, if that lies within
-    half a period of the deadline and after the cycle's end: pose streams repeat with the
-    control period (a 100 Hz mocap, a 30 Hz LOCAL_POSITION_NED at a 10 Hz cycle), so the
-    cycle then starts on fresh poses instead of ones up to a stream period old, which is
-    most of the pose-to-setpoint latency otherwise. A stream that does not repeat with the
-    period only moves the phase around; any phase is as good as the plain schedule's.
+    starts ``guard_s`` (:data:`POSE_GUARD_S`, :data:`MOCAP_POSE_GUARD_S`) after the
+    arrival one period later, if that lies within half a period of the deadline and
+    after the cycle's end: pose streams repeat with the control period (a 100 Hz mocap,
+    a 30 Hz LOCAL_POSITION_NED at a 10 Hz cycle), so the cycle then starts on fresh poses
+    instead of ones up to a stream period old, which is most of the pose-to-setpoint
+    latency otherwise. A stream that does not repeat with the period only moves the
+    phase around; any phase is as good as the plain schedule's.
     """
     if end_s > deadline_s:  # overran: a full period for the next one, from now
         return end_s
     if newest_pose_s is not None:
-        start = newest_pose_s + period_s + POSE_GUARD_S
+        start = newest_pose_s + period_s + guard_s
         if abs(start - deadline_s) <= 0.5 * period_s and start > end_s:
             return start
     return deadline_s
@@ -741,7 +750,11 @@ class Station:
             if end > deadline:
                 self._missed += 1
             next_s = next_cycle_start(
-                deadline, end, period, self._newest_pose_s if self._align else None
+                deadline,
+                end,
+                period,
+                self._newest_pose_s if self._align else None,
+                POSE_GUARD_S if self._poses is None else MOCAP_POSE_GUARD_S,
             )
             wait = next_s - self._clock()
             if wait > 0.0:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from groundstation.runtime.station import POSE_GUARD_S, next_cycle_start
+from groundstation.runtime.station import MOCAP_POSE_GUARD_S, POSE_GUARD_S, next_cycle_start
 
 T = 0.1
 
@@ -24,19 +24,22 @@ def test_the_next_cycle_starts_just_after_the_next_poses_arrive() -> None:
     assert start == pytest.approx(0.977 + POSE_GUARD_S)
 
 
-def test_cycles_that_follow_the_schedule_lock_onto_a_periodic_stream() -> None:
-    period_pose = 1.0 / 30.0
+@pytest.mark.parametrize(
+    ("period_pose", "guard"),
+    [(1.0 / 30.0, POSE_GUARD_S), (1.0 / 100.0, MOCAP_POSE_GUARD_S)],  # MAVLink 30 Hz, mocap
+)
+def test_cycles_that_follow_the_schedule_lock_onto_a_periodic_stream(period_pose, guard) -> None:
     offset = 0.0123  # the stream's phase against the station's clock
-    arrivals = [offset + j * period_pose for j in range(400)]
+    arrivals = [offset + j * period_pose for j in range(int(7.0 / period_pose))]  # 7 s
     next_s, ages = 0.0, []
     for _ in range(60):
         now = next_s
         newest = max(a for a in arrivals if a <= now) if now >= arrivals[0] else None
         if newest is not None:
             ages.append(now - newest)
-        next_s = next_cycle_start(now + T, now + 0.03, T, newest)
-    assert max(ages[:2]) > 0.01  # unlocked at first
-    assert all(age == pytest.approx(POSE_GUARD_S, abs=1e-9) for age in ages[2:])
+        next_s = next_cycle_start(now + T, now + 0.03, T, newest, guard)
+    assert max(ages[:2]) > guard + 1e-3  # unlocked at first
+    assert all(age == pytest.approx(guard, abs=1e-9) for age in ages[2:])
 
 
 def test_no_phase_shift_beyond_half_a_period_or_into_the_cycle() -> None:
