@@ -3,8 +3,11 @@ no collision, while the station keeps flying the others."""
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -152,6 +155,49 @@ def test_a_controller_thread_that_raises_brakes_its_vehicle() -> None:
     assert "controller_failure" in _event_kinds(summary, FAULTY)
     assert _faulty(summary).action == Action.BRAKE.name
     assert _by_sysid(state, 2)["landed"]  # braked, then landed with the others
+
+
+def _controller_processes() -> list[int]:
+    """Process ids of this process's controller children (as ``ps`` would find them)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
+            stat = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if b"groundstation.runtime.shards" in cmd and int(stat[1]) == os.getpid():
+            out.append(int(entry))
+    return out
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="finds the child through /proc")
+def test_a_controller_process_killed_mid_flight_brakes_its_vehicles_only() -> None:
+    data = mission_data(flock_s=9.0)
+    data["mission"]["controller_processes"] = 2  # v2 and v4 (indices 1, 3) in the child
+    killed: list[int] = []
+
+    def crash(p: SitlProcess, s: Station) -> None:
+        for pid in _controller_processes():
+            os.kill(pid, signal.SIGKILL)  # what the kernel's OOM killer would do
+            killed.append(pid)
+
+    summary, state, _ = _fly_with_fault(data, crash)
+    assert len(killed) == 1
+    assert summary.controller_processes == 2
+    assert summary.separation_violations == 0, summary.min_separation_m
+    by_id = {v.vehicle_id: v for v in summary.vehicles}
+    for vid in ("v2", "v4"):  # their controllers are gone: the defined safe state
+        assert "controller_failure" in _event_kinds(summary, vid), summary.events
+        assert by_id[vid].action == Action.BRAKE.name, by_id[vid]
+    for vid in ("v1", "v3"):  # theirs run in the station: they flocked on
+        assert by_id[vid].took_off and by_id[vid].action == "NONE", by_id[vid]
+        assert not _event_kinds(summary, vid) - {"setpoint_clamped"}, summary.events
+    for sysid in (1, 2, 3, 4):  # and every vehicle landed in the end
+        sim = _by_sysid(state, sysid)
+        assert sim["landed"] and not sim["armed"], sim
 
 
 class _Stalls(LocalController):
