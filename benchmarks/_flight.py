@@ -3,6 +3,7 @@ the machine they ran on, a flight summary's figures as JSON, and the printed tab
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -39,6 +40,16 @@ def machine() -> dict[str, Any]:
 
 def _percentiles(values: tuple[float, float, float]) -> dict[str, float]:
     return dict(zip(("p50", "p99", "max"), values, strict=True))
+
+
+def add_processes_argument(ap: argparse.ArgumentParser) -> None:
+    """``--processes``: the mission's ``controller_processes`` for the flight."""
+    ap.add_argument(
+        "--processes",
+        type=int,
+        default=0,
+        help="processes running the controllers (mission.controller_processes; 0: one per CPU)",
+    )
 
 
 def flight_figures(s: FlightSummary) -> dict[str, Any]:

@@ -29,7 +29,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from _flight import flight_figures, machine, report, timing_rows  # noqa: E402
+from _flight import add_processes_argument, flight_figures, machine, report, timing_rows  # noqa: E402
 
 from groundstation.missions import Mission, mission_from_mapping  # noqa: E402
 from groundstation.runtime.compose import make_bridges, make_pose_source  # noqa: E402
@@ -109,12 +109,7 @@ def main() -> None:
         action="store_true",
         help="admm.avoid_uncoordinated = false (the paper's controller: mates beyond r_c unseen)",
     )
-    ap.add_argument(
-        "--processes",
-        type=int,
-        default=0,
-        help="processes running the controllers (mission.controller_processes; 0: one per CPU)",
-    )
+    add_processes_argument(ap)
     ap.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_experiment.json"
     )

@@ -24,7 +24,7 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from _flight import flight_figures, machine, report, timing_rows
+from _flight import add_processes_argument, flight_figures, machine, report, timing_rows
 
 from groundstation.missions import mission_from_mapping
 from groundstation.runtime.compose import make_bridges
@@ -64,12 +64,7 @@ def main() -> None:
         help="the plain absolute schedule, not phase-locked to the poses",
     )
     ap.add_argument("--no-pin", action="store_true", help="let the station's threads use every CPU")
-    ap.add_argument(
-        "--processes",
-        type=int,
-        default=0,
-        help="processes running the controllers (mission.controller_processes; 0: one per CPU)",
-    )
+    add_processes_argument(ap)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_runtime.json"))
     args = ap.parse_args()
     mission = _mission(args.vehicles, args.minutes, args.processes)

@@ -26,7 +26,7 @@ import subprocess
 import sys
 import threading
 import traceback
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Iterator
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -39,7 +39,7 @@ _CLOSE = -2
 """Destination of the station's request that the child end."""
 _INIT = -3
 """Destination of the start-up message: (flock, admm, n, vehicles, cpu)."""
-BATCH = -4
+_BATCH = -4
 """Destination of a list of ``(destination, message)`` sent in one write."""
 
 
@@ -78,7 +78,7 @@ class PipeLink:
         if len(items) == 1:
             self.send(*items[0])
         elif items:
-            self.send(BATCH, items)
+            self.send(_BATCH, items)
 
     def receive(self) -> tuple[int, Any] | None:
         """The next ``(destination, message)``, or None once the pipe is closed."""
@@ -88,6 +88,16 @@ class PipeLink:
             self.open = False
             return None
         return got
+
+    def messages(self) -> Iterator[tuple[int, Any]]:
+        """Every ``(destination, message)`` received, batches taken apart, until the
+        pipe closes."""
+        while (got := self.receive()) is not None:
+            destination, message = got
+            if destination == _BATCH:
+                yield from message
+            else:
+                yield destination, message
 
     def poll(self, timeout_s: float) -> bool:
         """Whether something can be received within ``timeout_s``."""
@@ -136,14 +146,12 @@ def _serve(link: PipeLink) -> None:
         link.send(COORDINATOR, ("error", traceback.format_exc(limit=6)))
         return
     link.send(COORDINATOR, ("ready", os.getpid()))
-    while (got := link.receive()) is not None:
-        destination, message = got
+    for destination, message in link.messages():
         if destination == _CLOSE:
             break
-        for d, m in message if destination == BATCH else ((destination, message),):
-            box = boxes.get(d)
-            if box is not None:
-                box.put(m)
+        box = boxes.get(destination)
+        if box is not None:
+            box.put(message)
     for box in boxes.values():
         box.put(Shutdown())
     for w in workers:
@@ -237,8 +245,8 @@ class ControllerProcess:
     def _read(
         self, deliver: Callable[[int, object], None], on_end: Callable[[ControllerProcess], None]
     ) -> None:
-        while (got := self.link.receive()) is not None:
-            deliver(*got)
+        for destination, message in self.link.messages():
+            deliver(destination, message)
         on_end(self)
 
     def inbox(self, vehicle: int) -> PipeInbox:
@@ -285,7 +293,6 @@ def main(argv: list[str] | None = None) -> None:
 
 
 __all__ = [
-    "BATCH",
     "COORDINATOR",
     "ControllerProcess",
     "PipeInbox",

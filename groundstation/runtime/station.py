@@ -65,6 +65,7 @@ from groundstation.runtime.workers import (
     ThreadedDmpc,
     WorkerResult,
     default_controllers,
+    processes_possible,
 )
 from groundstation.safety.choke import choke
 from groundstation.safety.monitors import (
@@ -335,6 +336,7 @@ class Station:
         _, alpha = admm_adjustments(mission.flock, mission.admm)
         self.separation_floor_m = mission.flock.r_sep_m - float(alpha)
         self._dmpc: ThreadedDmpc | None = None
+        self._pose_guard_s = POSE_GUARD_S if poses is None else MOCAP_POSE_GUARD_S
         self.controller_processes = 1
         """Processes that ran the controller workers (the station's included)."""
         self._t0 = clock()
@@ -372,27 +374,26 @@ class Station:
 
     def fly(self) -> FlightSummary:
         """Run the mission sequence; always ends with every airborne vehicle landing."""
-        allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
         affinity = _pin_to_one_cpu() if self._pin_cpu else None
         try:
             if any(step.action == "flock" for step in self.mission.sequence):
-                # Before connecting: controller processes start while the vehicles do.
-                self._dmpc = self._start_controllers(allowed, pinned=affinity is not None)
+                # Before connecting: controller processes start while the vehicles do,
+                # on the CPUs this process no longer uses if it is pinned.
+                free = sorted(affinity - os.sched_getaffinity(0)) if affinity else None
+                self._dmpc = self._start_controllers(cpus, free)
             return self._fly()
         finally:
             if affinity is not None:
                 os.sched_setaffinity(0, affinity)
 
-    def _start_controllers(self, allowed: Sequence[int], *, pinned: bool) -> ThreadedDmpc:
-        """The flock controller: its workers in this process and, if the mission and
-        the CPUs allow, in child processes (one per CPU, on the CPUs this one is not
-        pinned to)."""
+    def _start_controllers(self, cpus: int, free: Sequence[int] | None) -> ThreadedDmpc:
+        """The flock controller: its workers in this process and, if the mission, the
+        controllers and the ``cpus`` allow, in child processes (on the ``free`` CPUs)."""
         n = len(self._vehicles)
-        custom = self._controllers is not default_controllers or self._clock is not time.monotonic
         wanted = self.mission.settings.controller_processes
-        processes = 1 if custom else controller_processes(wanted, n, max(len(allowed), 1))
-        mine = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
-        others = [c for c in allowed if c not in mine] if pinned else []
+        possible = processes_possible(self._controllers, self._clock)
+        processes = controller_processes(wanted, n, cpus) if possible else 1
         dmpc = ThreadedDmpc(
             self.mission.flock,
             self.mission.admm,
@@ -400,7 +401,7 @@ class Station:
             clock=self._clock,
             controllers=self._controllers,
             processes=processes,
-            cpus=others or None,
+            cpus=free or None,
         )
         if processes > 1:
             self._progress(f"controllers in {processes} processes ({n} vehicles)")
@@ -695,10 +696,8 @@ class Station:
         self._progress(f"all {len(self._vehicles)} vehicles at {altitude_m:g} m")
 
     def _flock(self, duration_s: float) -> None:
-        if self._dmpc is None:
-            self._dmpc = self._start_controllers([], pinned=False)
-        else:  # a fresh start for every flocking step, as a new controller would have
-            self._dmpc.reset()
+        assert self._dmpc is not None  # started by fly(), since the sequence flocks
+        self._dmpc.reset()  # a fresh start for every flocking step
         if self._dmpc.fallback_reason:
             self._progress(f"warning: {self._dmpc.fallback_reason}; those controllers run here")
         self._flock_start = self._clock()
@@ -754,7 +753,7 @@ class Station:
                 end,
                 period,
                 self._newest_pose_s if self._align else None,
-                POSE_GUARD_S if self._poses is None else MOCAP_POSE_GUARD_S,
+                self._pose_guard_s,
             )
             wait = next_s - self._clock()
             if wait > 0.0:

@@ -48,7 +48,7 @@ from groundstation.control.problem import (
     vehicle_obstacles,
 )
 from groundstation.control.types import FloatArray, Obstacle, Reference
-from groundstation.runtime.shards import BATCH, COORDINATOR, ControllerProcess
+from groundstation.runtime.shards import COORDINATOR, ControllerProcess
 from groundstation.runtime.transport import Departed, Inbox, Mailbox, QueueTransport, put_all
 
 # --------------------------------------------------------------------------- messages
@@ -380,6 +380,12 @@ def default_controllers(flock: FlockParams, admm: AdmmParams, n: int) -> Sequenc
     return DmpcController(flock, admm, n).controllers
 
 
+def processes_possible(controllers: ControllerFactory, clock: Callable[[], float]) -> bool:
+    """Whether workers may run in child processes: a child builds the default
+    controllers itself, and deadlines cross processes on ``time.monotonic``."""
+    return controllers is default_controllers and clock is time.monotonic
+
+
 class ThreadedDmpc:
     """DMPC-ADMM over worker threads: the runtime's flock controller.
 
@@ -415,9 +421,7 @@ class ThreadedDmpc:
         cpus: Sequence[int] | None = None,
         start_timeout_s: float = 60.0,
     ) -> None:
-        if processes > 1 and (
-            controllers is not default_controllers or clock is not time.monotonic
-        ):
+        if processes > 1 and not processes_possible(controllers, clock):
             raise ValueError("controller processes need the default controllers and time.monotonic")
         self.flock = flock
         self.admm = admm
@@ -467,10 +471,6 @@ class ThreadedDmpc:
 
     def _deliver(self, destination: int, message: object) -> None:
         """Route what a child sent: to the coordinator, a worker here, or another child."""
-        if destination == BATCH:
-            for d, m in message:  # type: ignore[attr-defined]
-                self._deliver(d, m)
-            return
         box = self._coordinator if destination == COORDINATOR else self._boxes.get(destination)
         if box is not None:
             box.put(message)
@@ -505,12 +505,11 @@ class ThreadedDmpc:
         now = self._clock()
         for j in child.vehicles:
             self._coordinator.put(WorkerResult(j, k, None, 0, _PROCESS_ENDED, now))
-            for i, box in self._boxes.items():
-                if i not in child.vehicles:
-                    box.put(Departed(j, i, k))
+        others = [i for i in self._boxes if i not in child.vehicles]
+        put_all(self._boxes, ((i, Departed(j, i, k)) for j in child.vehicles for i in others))
 
     @property
-    def process_ids(self) -> dict[int, int | None]:
+    def process_ids(self) -> dict[int, int]:
         """Vehicle index → process id of a child running its worker (the others run here)."""
         return {i: c.pid for c in self._children for i in c.vehicles}
 
@@ -523,8 +522,7 @@ class ThreadedDmpc:
     def reset(self) -> None:
         """Every worker forgets its plans, multipliers and warm starts before its next step."""
         self._ensure_started()
-        for box in self._boxes.values():
-            box.put(Reset())
+        put_all(self._boxes, ((i, Reset()) for i in self._boxes))
 
     def kill_process_of(self, vehicle: int) -> None:
         """End the child process that runs ``vehicle``'s worker at once (fault tests)."""
@@ -591,6 +589,7 @@ class ThreadedDmpc:
             flock,
             avoid_uncoordinated=self.admm.avoid_uncoordinated,
         )
+        nbrs = [tuple(active[b] for b in local[a]) for a in range(len(active))]
         commands = [
             (
                 i,
@@ -598,7 +597,7 @@ class ThreadedDmpc:
                     k,
                     np.asarray(states[i], float),
                     ref,
-                    tuple(active[b] for b in local[a]),
+                    nbrs[a],
                     *obstacles_of[a],
                     worker_deadline,
                 ),
@@ -611,7 +610,7 @@ class ThreadedDmpc:
         finished = {i: WorkerResult(i, k, None, 0, _PROCESS_ENDED, start) for i in ended}
         running = set(active)  # workers whose result is still to come
         iterating = set(active)  # workers that still iterate
-        neighbours = {i: {active[b] for b in local[a]} for a, i in enumerate(active)}
+        neighbours = {i: set(nbrs[a]) for a, i in enumerate(active)}
         last: dict[int, float] = {}  # each worker's latest residual of (12)
         iteration_start = self._clock()
         for it in range(1, self.admm.max_iterations + 1):
@@ -698,4 +697,5 @@ __all__ = [
     "ThreadedDmpc",
     "WorkerResult",
     "default_controllers",
+    "processes_possible",
 ]

@@ -11,9 +11,11 @@ import time
 import numpy as np
 import pytest
 
+from groundstation.control.admm import LocalController
 from groundstation.runtime.shards import controller_processes
 from groundstation.runtime.workers import FlockStepResult, ThreadedDmpc
 from sim.scenario import load_builtin
+from tests.runtime.conftest import controllers_as
 
 
 @pytest.fixture
@@ -92,10 +94,7 @@ def test_a_controller_process_that_does_not_start_in_time_is_replaced_by_threads
         dmpc.close()
 
 
-def test_custom_controllers_stay_in_threads(paper) -> None:
-    from groundstation.control.admm import LocalController
-    from tests.runtime.conftest import controllers_as
-
+def test_custom_controllers_are_refused_in_processes(paper) -> None:
     with pytest.raises(ValueError, match="default controllers"):
         ThreadedDmpc(
             paper.flock, paper.admm, 10, processes=2, controllers=controllers_as(LocalController)
