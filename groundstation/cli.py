@@ -100,7 +100,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     out = _console()
     err = _console(stderr=True)
     sc = resolve_scenario(args.scenario)
-    sc = with_overrides(sc, steps=args.steps, seed=args.seed, epsilon=args.epsilon)
+    sc = with_overrides(sc, steps=args.steps, seed=args.seed, epsilon=args.epsilon, rho=args.rho)
     if args.controller == "dmpc":
         for w in paper_warnings(sc.flock, sc.admm):
             err.print(f"[bold]warning:[/bold] {w}")
@@ -306,11 +306,11 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
     from groundstation.montecarlo import RunSummary, monte_carlo, paper_cases, write_summary
     from groundstation.plots import plot_monte_carlo
-    from sim.scenario import resolve_scenario
+    from sim.scenario import resolve_scenario, with_overrides
 
     out = _console()
     err = _console(stderr=True)
-    sc = resolve_scenario(args.scenario)
+    sc = with_overrides(resolve_scenario(args.scenario), rho=args.rho)
     steps = args.steps or sc.steps
     cases = [c for c in paper_cases(tuple(args.epsilons)) if c.controller in args.controllers]
     if not cases:
@@ -326,10 +326,12 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
             sc, cases, args.runs, steps, jobs=args.jobs, first_seed=args.first_seed, progress=tick
         )
     args.out.mkdir(parents=True, exist_ok=True)
-    write_summary(summaries, curves, t_s, args.out / "montecarlo.json")
+    write_summary(summaries, curves, t_s, args.out / "montecarlo.json", scenario=sc)
     write_summary(summaries, curves, t_s, args.out / "montecarlo.csv")
     paths = plot_monte_carlo(curves, t_s, args.out)
-    table = Table(title=f"Monte Carlo: {args.runs} runs × {steps} steps of {sc.name}")
+    table = Table(
+        title=f"Monte Carlo: {args.runs} runs × {steps} steps of {sc.name} (ρ = {sc.admm.rho:g})"
+    )
     for col in (
         "case",
         "e(k) last 20 %",
@@ -438,6 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None, help="override the scenario's steps")
     p.add_argument("--seed", type=int, default=None, help="override the random placement seed")
     p.add_argument("--epsilon", type=float, default=None, help="override the ADMM ε of (12)")
+    p.add_argument("--rho", type=float, default=None, help="override the ADMM penalty ρ of (10)")
     p.add_argument("--log", type=Path, default=None, help="write the run as an MCAP file")
     p.add_argument("--plots", type=Path, default=None, help="write Figs. 1-5 into this folder")
     p.set_defaults(func=_cmd_simulate)
@@ -447,6 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--epsilons", type=float, nargs="+", default=[0.1, 0.5, 1.0])
+    p.add_argument("--rho", type=float, default=None, help="override the ADMM penalty ρ of (10)")
     p.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=list(CONTROLLERS))
     p.add_argument("--jobs", type=int, default=1, help="worker processes")
     p.add_argument("--first-seed", type=int, default=0)

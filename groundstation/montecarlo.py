@@ -152,8 +152,13 @@ def write_summary(
     curves: dict[str, dict[str, np.ndarray]],
     t_s: np.ndarray,
     path: Path,
+    scenario: Scenario | None = None,
 ) -> Path:
-    """Write per-run rows as CSV (``.csv``) or everything as JSON (any other suffix)."""
+    """Write per-run rows as CSV (``.csv``) or everything as JSON (any other suffix).
+
+    The JSON also names ``scenario`` and its ADMM settings (ε is per case), so a
+    summary says which ρ, iteration cap and stop rule produced it.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".csv":
         with path.open("w", newline="") as f:
@@ -163,7 +168,14 @@ def write_summary(
             for s in summaries:
                 writer.writerow(asdict(s))
         return path
-    doc = {
+    doc: dict[str, object] = {}
+    if scenario is not None:
+        doc["scenario"] = {
+            "name": scenario.name,
+            "source": scenario.source,
+            "admm": asdict(scenario.admm),
+        }
+    doc |= {
         "runs": [asdict(s) for s in summaries],
         "t_s": t_s.tolist(),
         "curves": {lab: {k: v.tolist() for k, v in c.items()} for lab, c in curves.items()},

@@ -181,6 +181,7 @@ def with_overrides(
     epsilon: float | None = None,
     max_iterations: int | None = None,
     tightening: str | None = None,
+    rho: float | None = None,
 ) -> Scenario:
     """A copy of ``scenario`` with some values replaced, validated like a file.
 
@@ -194,6 +195,7 @@ def with_overrides(
         epsilon: New ADMM residual bound ε (``admm.epsilon``).
         max_iterations: New ADMM iteration cap (``admm.max_iterations``).
         tightening: ``"none"`` or ``"lemma1"`` (``admm.tightening``).
+        rho: New ADMM penalty ρ of (10) (``admm.rho``).
 
     Returns:
         The new scenario; ``source`` is kept.
@@ -213,6 +215,7 @@ def with_overrides(
         ("admm", "epsilon", epsilon),
         ("admm", "max_iterations", max_iterations),
         ("admm", "tightening", tightening),
+        ("admm", "rho", rho),
     ):
         if value is None:
             continue

@@ -41,6 +41,20 @@ def test_simulate_dmpc_warns_about_the_papers_contradictions(
     assert "Assumption 2" in err
 
 
+def test_simulate_rho_override_reaches_the_controller_and_the_log(tmp_path: Path) -> None:
+    log = tmp_path / "rho.mcap"
+    assert main(["simulate", "paper", "--steps", "2", "--rho", "100", "--log", str(log)]) == 0
+    assert json.loads(read_flight_log(log).metadata["admm_params"])["rho"] == 100.0
+
+
+def test_bad_rho_override_is_refused_naming_the_argument(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["simulate", "paper", "--steps", "2", "--rho", "-1"]) == 2
+    err = capsys.readouterr().err
+    assert "<arguments>" in err and "admm.rho" in err
+
+
 def test_bad_scenario_is_refused_naming_file_and_key(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -64,10 +78,12 @@ def test_montecarlo_writes_summaries_and_figures(
     out = tmp_path / "mc"
     code = main(
         ["montecarlo", "--runs", "2", "--steps", "5", "--controllers", "centralized",
-         "olfati-saber", "--out", str(out)]
+         "olfati-saber", "--rho", "250", "--out", str(out)]
     )  # fmt: skip
     assert code == 0
     doc = json.loads((out / "montecarlo.json").read_text())
+    assert doc["scenario"]["name"] == "paper"
+    assert doc["scenario"]["admm"]["rho"] == 250.0
     assert {r["label"] for r in doc["runs"]} == {"Centralized MPC", "Olfati-Saber"}
     assert len(doc["runs"]) == 4
     assert len(doc["t_s"]) == 5

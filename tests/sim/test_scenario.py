@@ -274,8 +274,9 @@ def test_impossible_random_placement_is_refused(tmp_path: Path) -> None:
 
 def test_overrides_revalidate_and_resample() -> None:
     s = scenario_from_mapping(random_base(), "<test>")
-    same = with_overrides(s, steps=5, epsilon=0.5, max_iterations=3, tightening="lemma1")
+    same = with_overrides(s, steps=5, epsilon=0.5, max_iterations=3, tightening="lemma1", rho=100.0)
     assert (same.steps, same.admm.epsilon, same.admm.max_iterations) == (5, 0.5, 3)
+    assert same.admm.rho == 100.0
     assert same.admm.tightening == "lemma1"
     assert same.source == "<test>"
     assert np.array_equal(same.initial_state.position_m, s.initial_state.position_m)
@@ -296,6 +297,8 @@ def test_overrides_revalidate_and_resample() -> None:
         ({"epsilon": math.nan}, "admm.epsilon"),
         ({"max_iterations": 0}, "admm.max_iterations"),
         ({"tightening": "lemma2"}, "admm.tightening"),
+        ({"rho": 0.0}, "admm.rho"),
+        ({"rho": math.inf}, "admm.rho"),
     ],
 )
 def test_bad_overrides_name_the_arguments(kwargs: dict[str, Any], key: str) -> None:
