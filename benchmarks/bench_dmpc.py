@@ -6,6 +6,7 @@ Run by hand, one at a time (the numbers are wall times of a single thread):
     python benchmarks/bench_dmpc.py --scaling                        # n x H, DMPC only
     python benchmarks/bench_dmpc.py --steps 40 --n 10 25 --horizon 10 15 --repeat 3
     python benchmarks/bench_dmpc.py --scaling --stop local           # (12) per neighbourhood
+    python benchmarks/bench_dmpc.py --scaling --steps 250 --skip 200  # the formed flock
 
 Every case is the paper scenario (``sim/scenarios/paper.toml``: its seed, ρ, ε, cap of
 ten ADMM iterations) with n vehicles placed at the paper's density: uniform in a
@@ -15,7 +16,9 @@ flock; "solver share" is the part of it inside ``QpWorkspace.solve`` (the exact
 constraint-generation solve: DAQP plus the row checks around it, as
 ``ControlStats.solver_ms`` counts it); "DAQP share" only the calls into DAQP itself
 (setup, update, solve), timed through a thin proxy around ``daqp.Model`` (about a
-microsecond per call). Prints a table and writes JSON into benchmarks/results/.
+microsecond per call). ``--skip K`` flies K steps before the timed ones (the flock forms
+in them) and reports only the steps after. Prints a table and writes JSON into
+benchmarks/results/.
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ import numpy as np
 from _flight import cpu_model
 
 from groundstation.control.factory import make_controller
+from groundstation.control.metrics import summarize
+from groundstation.control.params import StopRule
 from sim.runner import run_scenario
 from sim.scenario import Scenario, load_builtin, scenario_from_mapping
 
@@ -112,12 +117,17 @@ def daqp_timer() -> Iterator[type[_TimedModel]]:
 
 
 def run_case(
-    name: str, sc: Scenario, epsilon: float | None = None, stop: str | None = None
+    name: str,
+    sc: Scenario,
+    epsilon: float | None = None,
+    stop: StopRule | None = None,
+    skip: int = 0,
 ) -> dict[str, Any]:
     """One closed-loop run of controller ``name`` on ``sc`` and its timing figures.
 
     ``epsilon`` overrides the ADMM stop criterion (12); 0 runs every step to the cap.
-    ``stop`` overrides where (12) is checked (``"local"`` or ``"global"``).
+    ``stop`` overrides where (12) is checked (``"local"`` or ``"global"``). The figures
+    are of the steps from ``skip`` on (the whole run's DAQP share excepted).
     """
     n = sc.initial_state.n
     admm = sc.admm if epsilon is None else replace(sc.admm, epsilon=epsilon)
@@ -129,22 +139,28 @@ def run_case(
         res = run_scenario(sc, ctrl)
         wall = time.perf_counter() - t0
         daqp_ms = 1e3 * timer.total_s
-    comp = np.array([r.stats.compute_ms for r in res.records])
-    solver = np.array([r.stats.solver_ms for r in res.records])
-    iters = np.array([r.stats.iterations for r in res.records])
-    vehicle_iters = np.array([r.stats.mean_vehicle_iterations for r in res.records])
-    degree = np.array([2.0 * len(r.edges) / n for r in res.records])
+    if not 0 <= skip < len(res.records):
+        raise SystemExit(f"--skip {skip} leaves no step of {len(res.records)}")
+    timed = res.records[skip:]
+    all_comp = np.array([r.stats.compute_ms for r in res.records])
+    comp = np.array([r.stats.compute_ms for r in timed])
+    solver = np.array([r.stats.solver_ms for r in timed])
+    iters = np.array([r.stats.iterations for r in timed])
+    vehicle_iters = np.array([r.stats.mean_vehicle_iterations for r in timed])
+    degree = np.array([2.0 * len(r.edges) / n for r in timed])
+    tail = summarize(list(timed), sc.flock)
     return {
         "controller": name,
         "n": n,
         "horizon": sc.flock.horizon,
         "steps": len(res.records),
+        "skipped_steps": skip,
         "median_step_ms": float(np.median(comp)),
         "p95_step_ms": float(np.percentile(comp, 95)),
         "per_vehicle_ms": float(np.median(comp) / n),
         "per_vehicle_iteration_ms": float(np.median(comp / iters) / n),
         "solver_share": float(solver.sum() / max(comp.sum(), 1e-9)),
-        "daqp_share": float(daqp_ms / max(comp.sum(), 1e-9)),
+        "daqp_share": float(daqp_ms / max(all_comp.sum(), 1e-9)),
         "mean_admm_iterations": float(iters.mean()),
         "mean_vehicle_iterations": float(vehicle_iters.mean()),
         "stop": admm.stop,
@@ -152,6 +168,8 @@ def run_case(
         "epsilon": admm.epsilon,
         "fallbacks": int(sum(r.stats.fallbacks for r in res.records)),
         "min_separation_m": float(res.metrics.min_separation_m),
+        "timed_min_separation_m": float(tail.min_separation_m),
+        "final_tracking_error": float(tail.final_tracking_error),
         "wall_s": wall,
     }
 
@@ -218,6 +236,9 @@ def main() -> None:
     ap.add_argument(
         "--stop", choices=["local", "global"], default=None, help="where (12) is checked"
     )
+    ap.add_argument(
+        "--skip", type=int, default=0, help="untimed steps first (the flock forms in them)"
+    )
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     if args.scaling:
@@ -226,6 +247,7 @@ def main() -> None:
         controllers = args.controllers or ["dmpc"]
         steps = args.steps or 15
         suffix = "" if args.stop in (None, "global") else f"_{args.stop}"
+        suffix += f"_from{args.skip}" if args.skip else ""
         out = args.out or RESULTS / f"bench_scaling{suffix}.json"
     else:
         ns = args.n or [PAPER_N]
@@ -239,7 +261,10 @@ def main() -> None:
             sc = scenario_for(n, h, steps, args.seed)
             for name in controllers:
                 row = _median_of(
-                    [run_case(name, sc, args.epsilon, args.stop) for _ in range(args.repeat)]
+                    [
+                        run_case(name, sc, args.epsilon, args.stop, args.skip)
+                        for _ in range(args.repeat)
+                    ]
                 )
                 rows.append(row)
                 _print_row(row)

@@ -328,7 +328,15 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     write_summary(summaries, curves, t_s, args.out / "montecarlo.json", scenario=sc)
     write_summary(summaries, curves, t_s, args.out / "montecarlo.csv")
-    paths = plot_monte_carlo(curves, t_s, args.out)
+    paths = plot_monte_carlo(
+        curves,
+        t_s,
+        args.out,
+        subtitle=(
+            f"{args.runs} runs of {sc.name}, ρ = {sc.admm.rho:g}, "
+            f"cap of {sc.admm.max_iterations} ADMM iterations"
+        ),
+    )
     table = Table(
         title=f"Monte Carlo: {args.runs} runs × {steps} steps of {sc.name} (ρ = {sc.admm.rho:g})"
     )

@@ -426,6 +426,7 @@ def plot_monte_carlo(
     out_dir: Path,
     *,
     prefix: str = "fig",
+    subtitle: str | None = None,
 ) -> list[Path]:
     """Write the paper's Figs. 6-8: Monte Carlo means per controller.
 
@@ -436,6 +437,7 @@ def plot_monte_carlo(
         t_s: (K,) times in s.
         out_dir: Directory for the PNGs (created if missing).
         prefix: File-name prefix.
+        subtitle: A second title line (e.g. the scenario and its ρ).
 
     Returns:
         Paths of ``{prefix}6_tracking_error.png``, ``{prefix}7_deviation_energy.png``
@@ -474,7 +476,7 @@ def plot_monte_carlo(
             if std is not None:
                 spread = np.asarray(std, dtype=np.float64)
                 ax.fill_between(t, mean - spread, mean + spread, color=color, alpha=0.2, lw=0)
-        ax.set_title(title)
+        ax.set_title(title if subtitle is None else f"{title}\n{subtitle}")
         ax.set_ylabel(ylabel)
         _time_axis(ax)
         _legend(ax, len(curves))

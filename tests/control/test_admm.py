@@ -31,7 +31,7 @@ from groundstation.control.types import FlockState, Reference, StepRecord
 from groundstation.errors import ModelError
 from sim.flock import step_flock
 from sim.runner import INPUT_BOUND_SLACK, run_scenario
-from sim.scenario import load_builtin
+from sim.scenario import load_builtin, scenario_from_mapping, with_overrides
 
 # A small 2-D case whose separation constraints are inactive: r_sep = 0.5 m while the
 # vehicles are 6-13 m apart, within r_c = 9 m of some but not all of the others.
@@ -339,6 +339,34 @@ def test_paper_scenario_keeps_inputs_bounded_and_vehicles_apart() -> None:
     result = run_scenario(scenario, ctrl, steps=30, on_step=check)
     assert len(result.records) == 30
     assert result.metrics.min_separation_m >= floor
+
+
+def test_an_early_stop_of_12_at_large_rho_leaves_the_flock_loose() -> None:
+    # docs/paper-notes.md, "Why a large ρ leaves the flock loose": at ρ = 1000, (12) is
+    # met after one or two solves, while the plans are still far from the joint optimum;
+    # each vehicle leaves room for the inward move its neighbours announce. Five vehicles
+    # of the paper scenario: run to ε = 0.001 the flock packs near r_n, at ε = 0.1 not.
+    raw = dict(load_builtin("paper")._raw or {})
+    raw["scenario"] = {"name": "five", "steps": 120, "seed": 1}
+    raw["vehicles"] = {"random": {"count": 5, "center_m": [0.0, 0.0], "spread_m": 7.0}}
+    raw["obstacles"] = []
+    base = scenario_from_mapping(raw, "<test>")
+    assert base.admm.rho == 1000.0
+    nearest = {}
+    tail = {}
+    for eps in (0.1, 0.001):
+        sc = with_overrides(base, epsilon=eps)
+        result = run_scenario(sc, DmpcController(sc.flock, sc.admm, 5))
+        assert result.metrics.min_separation_m >= sc.flock.r_sep_m - 0.1  # α(ε) <= 0.1
+        p = result.records[-1].position_m
+        d = np.linalg.norm(p[:, None] - p[None], axis=2)
+        np.fill_diagonal(d, np.inf)
+        nearest[eps] = d.min(axis=1)
+        tail[eps] = result.metrics.tail_tracking_error
+    r_n = base.flock.r_sep_m
+    assert np.all(nearest[0.1] > r_n + 0.5)  # loose: nobody presses on a neighbour
+    assert np.all(nearest[0.001] < r_n + 0.4)  # packed
+    assert tail[0.001] < 0.93 * tail[0.1]
 
 
 def test_no_infeasible_local_problem_while_the_network_is_unchanged() -> None:
