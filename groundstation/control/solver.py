@@ -28,6 +28,7 @@ so between ADMM iterations nothing but f changes.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from enum import StrEnum
@@ -303,7 +304,7 @@ class _DaqpRestricted:
         self._model: Any = None
         self._held: tuple[object, ...] = ()  # arrays of the current setup (kept alive)
         self._rows = np.zeros(0, dtype=np.int64)
-        self._eye: dict[int, np.ndarray] = {}  # H = I of each size set up so far
+        self._eye = np.eye(0)  # H = I of the current setup (kept alive with its model)
         self._active_of: object | None = None  # the C of the active set below
         self._active_rows = np.zeros(0, dtype=np.intp)  # rows of C active at the last solution
         self._active_slacks = np.zeros(0, dtype=np.intp)  # soft rows whose s >= 0 was active
@@ -426,9 +427,7 @@ class _DaqpRestricted:
             active[:] = False
             active[self._active_slacks] = True
             sense[ne + k + np.flatnonzero(active[soft_rows])] = _DAQP_ACTIVE
-        eye = self._eye.get(n)
-        if eye is None:
-            eye = self._eye[n] = np.eye(n)
+        eye = self._eye = identity(n)
         model = daqp.Model()
         model.settings = {"primal_tol": self._eps_abs}
         flag, _ = model.setup(eye, f, a, upper, lower, sense)
@@ -439,6 +438,17 @@ class _DaqpRestricted:
             model.setup(eye, f, a, upper, lower, sense)
             seeded = False
         return model, seeded
+
+
+@functools.lru_cache(maxsize=32)
+def identity(n: int) -> np.ndarray:
+    """H = I of size n for DAQP's least-distance form, shared by every workspace.
+
+    DAQP only reads it. The cache is bounded: a workspace used to keep one identity per
+    size it had set up, and the sizes (variables plus the slacks of the soft working
+    rows) vary from setup to setup, so 100 vehicles held hundreds of MB after 50 steps.
+    """
+    return np.eye(n)
 
 
 KEEP_SLACK_PER_R_SEP = 0.12

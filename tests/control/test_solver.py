@@ -22,7 +22,7 @@ from groundstation.control.problem import (
     obstacle_predictions,
     reference_trajectory,
 )
-from groundstation.control.solver import Backend, QpSolution, QpWorkspace, SolveStatus
+from groundstation.control.solver import Backend, QpSolution, QpWorkspace, SolveStatus, identity
 from groundstation.errors import ModelError
 
 BACKENDS: tuple[Backend, ...] = ("daqp", "proxsuite")
@@ -232,6 +232,26 @@ def test_new_rows_every_instance_equal_fresh_workspaces(backend: Backend) -> Non
         fresh = _solve(QpWorkspace(backend), qp)
         assert got.u is not None and fresh.u is not None
         np.testing.assert_allclose(got.u, fresh.u, rtol=0, atol=1e-6)
+
+
+def test_daqp_identities_are_shared_and_bounded() -> None:
+    # DAQP gets H = I of the restricted QP's size (variables plus the slacks of the soft
+    # working rows), which changes from setup to setup. Workspaces used to keep one per
+    # size for good: 100 vehicles held hundreds of MB after 50 steps.
+    identity.cache_clear()
+    sizes = set()
+    for k, (d, h) in enumerate(itertools.product((1, 2, 3, 4), range(4, 17))):
+        ws = QpWorkspace("daqp")
+        st = _structure(d, 2, horizon=h)
+        qp = build_qp(st, _data(st, seed=k))
+        got = _solve(ws, qp)
+        assert got.solved and got.u is not None
+        np.testing.assert_allclose(got.u, _reference_solution(qp), rtol=0, atol=1e-5)
+        sizes.add(qp.nv)
+    info = identity.cache_info()
+    assert len(sizes) > info.maxsize  # more sizes than the cache holds ...
+    assert info.currsize == info.maxsize  # ... and it stayed at its bound
+    assert info.hits > 0  # setups of the same size share one
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
