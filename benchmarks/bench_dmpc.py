@@ -126,8 +126,10 @@ def run_case(
     """One closed-loop run of controller ``name`` on ``sc`` and its timing figures.
 
     ``epsilon`` overrides the ADMM stop criterion (12); 0 runs every step to the cap.
-    ``stop`` overrides where (12) is checked (``"local"`` or ``"global"``). The figures
-    are of the steps from ``skip`` on (the whole run's DAQP share excepted).
+    ``stop`` overrides where (12) is checked (``"local"`` or ``"global"``). The timing,
+    iteration and neighbour figures and ``timed_*``/``final_tracking_error`` are of the
+    steps from ``skip`` on; ``daqp_share``, ``fallbacks`` and ``min_separation_m`` of
+    the whole run.
     """
     n = sc.initial_state.n
     admm = sc.admm if epsilon is None else replace(sc.admm, epsilon=epsilon)

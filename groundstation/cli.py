@@ -328,18 +328,14 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     write_summary(summaries, curves, t_s, args.out / "montecarlo.json", scenario=sc)
     write_summary(summaries, curves, t_s, args.out / "montecarlo.csv")
+    study = f"{args.runs} runs of {sc.name}, ρ = {sc.admm.rho:g}"
     paths = plot_monte_carlo(
         curves,
         t_s,
         args.out,
-        subtitle=(
-            f"{args.runs} runs of {sc.name}, ρ = {sc.admm.rho:g}, "
-            f"cap of {sc.admm.max_iterations} ADMM iterations"
-        ),
+        subtitle=f"{study}, cap of {sc.admm.max_iterations} ADMM iterations",
     )
-    table = Table(
-        title=f"Monte Carlo: {args.runs} runs × {steps} steps of {sc.name} (ρ = {sc.admm.rho:g})"
-    )
+    table = Table(title=f"Monte Carlo: {study}, {steps} steps each")
     for col in (
         "case",
         "e(k) last 20 %",

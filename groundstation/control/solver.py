@@ -304,7 +304,6 @@ class _DaqpRestricted:
         self._model: Any = None
         self._held: tuple[object, ...] = ()  # arrays of the current setup (kept alive)
         self._rows = np.zeros(0, dtype=np.int64)
-        self._eye = np.eye(0)  # H = I of the current setup (kept alive with its model)
         self._active_of: object | None = None  # the C of the active set below
         self._active_rows = np.zeros(0, dtype=np.intp)  # rows of C active at the last solution
         self._active_slacks = np.zeros(0, dtype=np.intp)  # soft rows whose s >= 0 was active
@@ -427,7 +426,7 @@ class _DaqpRestricted:
             active[:] = False
             active[self._active_slacks] = True
             sense[ne + k + np.flatnonzero(active[soft_rows])] = _DAQP_ACTIVE
-        eye = self._eye = identity(n)
+        eye = identity(n)  # the model holds its own reference to it
         model = daqp.Model()
         model.settings = {"primal_tol": self._eps_abs}
         flag, _ = model.setup(eye, f, a, upper, lower, sense)
