@@ -23,7 +23,7 @@ nothing more.
 from __future__ import annotations
 
 import math
-from collections import defaultdict
+from collections import OrderedDict, defaultdict
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -158,6 +158,14 @@ class LocalResult:
     plan_mps2: FloatArray
 
 
+STRUCTURES_KEPT = 6
+"""Member counts of P_i whose structure and workspace a local controller keeps.
+
+A vehicle's neighbour count moves by one or two from step to step, and the warm plan
+always uses the count 1 (measured on the paper scenario: the same inputs and step
+time as an unbounded cache)."""
+
+
 class LocalController:
     """Controller i of Algorithm 1: owns P_i, its workspaces, λ_i and Z_i.
 
@@ -195,8 +203,9 @@ class LocalController:
         r_sep[0] = r_plan - alpha_m  # (14): relaxed at the first predicted step
         self._r_sep = tuple(r_sep)
         self._backend: Backend = backend
-        self._structures: dict[int, ProblemStructure] = {}
-        self._workspaces: dict[int, QpWorkspace] = {}
+        # By member count, most recently used last; at most STRUCTURES_KEPT of each.
+        self._structures: OrderedDict[int, ProblemStructure] = OrderedDict()
+        self._workspaces: OrderedDict[int, QpWorkspace] = OrderedDict()
         self.reset()
 
     def reset(self) -> None:
@@ -210,9 +219,17 @@ class LocalController:
 
     # -- structure ---------------------------------------------------------------------
     def structure(self, members: int) -> ProblemStructure:
-        """The (cached) structure of P_i with ``members`` vehicles (i first)."""
+        """The (cached) structure of P_i with ``members`` vehicles (i first).
+
+        The cache keeps the :data:`STRUCTURES_KEPT` member counts used last, with their
+        workspaces: the matrices of P_i grow with the square of the member count, so a
+        controller that saw every count of a flock packed together would hold them all.
+        """
         st = self._structures.get(members)
-        if st is None:
+        if st is not None:
+            self._structures.move_to_end(members)
+            self._workspaces.move_to_end(members)
+        else:
             st = ProblemStructure(
                 model=self._model,
                 terminal=self._terminal,
@@ -230,7 +247,15 @@ class LocalController:
             )
             self._structures[members] = st
             self._workspaces[members] = flock_workspace(self._backend, self._flock.r_sep_m)
+            while len(self._structures) > STRUCTURES_KEPT:
+                self._structures.popitem(last=False)
+                self._workspaces.popitem(last=False)
         return st
+
+    @property
+    def cached_member_counts(self) -> tuple[int, ...]:
+        """Member counts whose structure is cached, least recently used first."""
+        return tuple(self._structures)
 
     # -- phase 0 -------------------------------------------------------------------------
     def warm_plan(

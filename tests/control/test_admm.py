@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from groundstation.control import admm as admm_module
 from groundstation.control import dmpc as dmpc_module
 from groundstation.control.admm import (
     ConsensusMessage,
@@ -367,6 +368,34 @@ def test_an_early_stop_of_12_at_large_rho_leaves_the_flock_loose() -> None:
     assert np.all(nearest[0.1] > r_n + 0.5)  # loose: nobody presses on a neighbour
     assert np.all(nearest[0.001] < r_n + 0.4)  # packed
     assert tail[0.001] < 0.93 * tail[0.1]
+
+
+def test_a_bounded_structure_cache_gives_the_same_inputs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # While the paper's flock forms, neighbour counts run over 1-9: with room for two
+    # member counts, controllers rebuild structures and workspaces (cold) as they need
+    # them, and must fly the same inputs as with room for every count.
+    scenario = with_overrides(load_builtin("paper"), epsilon=1e-9, max_iterations=3)
+    inputs = {}
+    counts: dict[int, set[int]] = {}
+    for kept in (100, 2):
+        monkeypatch.setattr(admm_module, "STRUCTURES_KEPT", kept)
+        ctrl = DmpcController(scenario.flock, scenario.admm, scenario.initial_state.n)
+        seen: set[int] = set()
+
+        def check(
+            record: StepRecord, ctrl: DmpcController = ctrl, seen: set[int] = seen, kept: int = kept
+        ) -> None:
+            for c in ctrl.controllers:
+                assert len(c.cached_member_counts) <= kept
+                seen.update(c.cached_member_counts)
+
+        result = run_scenario(scenario, ctrl, steps=25, on_step=check)
+        inputs[kept] = np.stack([r.input_mps2 for r in result.records])
+        counts[kept] = seen
+    assert len(counts[100]) > 4  # the counts did change, so the small cache evicted
+    np.testing.assert_allclose(inputs[2], inputs[100], rtol=0, atol=1e-6)
 
 
 def test_no_infeasible_local_problem_while_the_network_is_unchanged() -> None:
