@@ -17,8 +17,10 @@ constraint-generation solve: DAQP plus the row checks around it, as
 ``ControlStats.solver_ms`` counts it); "DAQP share" only the calls into DAQP itself
 (setup, update, solve), timed through a thin proxy around ``daqp.Model`` (about a
 microsecond per call). ``--skip K`` flies K steps before the timed ones (the flock forms
-in them) and reports only the steps after. Prints a table and writes JSON into
-benchmarks/results/.
+in them) and reports only the steps after. "Hops" is the hop diameter of the proximity
+network (4) over the timed steps: consensus (23) crosses one hop per ADMM iteration.
+Prints a table and writes JSON into benchmarks/results/; ``--scaling`` also draws the
+figure (PNG, next to the JSON).
 """
 
 from __future__ import annotations
@@ -42,8 +44,10 @@ import numpy as np
 from _flight import cpu_model
 
 from groundstation.control.factory import make_controller
+from groundstation.control.graph import hop_diameter
 from groundstation.control.metrics import summarize
 from groundstation.control.params import StopRule
+from groundstation.plots import plot_scaling
 from sim.runner import run_scenario
 from sim.scenario import Scenario, load_builtin, scenario_from_mapping
 
@@ -150,6 +154,7 @@ def run_case(
     iters = np.array([r.stats.iterations for r in timed])
     vehicle_iters = np.array([r.stats.mean_vehicle_iterations for r in timed])
     degree = np.array([2.0 * len(r.edges) / n for r in timed])
+    hops = np.array([hop_diameter(r.position_m, sc.flock.r_comm_m) for r in timed])
     tail = summarize(list(timed), sc.flock)
     return {
         "controller": name,
@@ -167,6 +172,8 @@ def run_case(
         "mean_vehicle_iterations": float(vehicle_iters.mean()),
         "stop": admm.stop,
         "mean_neighbours": float(degree.mean()),
+        "mean_hop_diameter": float(hops.mean()),
+        "max_iterations": admm.max_iterations,
         "epsilon": admm.epsilon,
         "fallbacks": int(sum(r.stats.fallbacks for r in res.records)),
         "min_separation_m": float(res.metrics.min_separation_m),
@@ -193,7 +200,7 @@ def _print_row(row: dict[str, Any]) -> None:
         f"/iteration)  solver {100 * row['solver_share']:4.1f} %  "
         f"DAQP {100 * row['daqp_share']:4.1f} %  iterations {row['mean_admm_iterations']:.2f}"
         f" (per vehicle {row['mean_vehicle_iterations']:.2f}, stop {row['stop']})"
-        f"  neighbours {row['mean_neighbours']:.2f}",
+        f"  neighbours {row['mean_neighbours']:.2f}  hops {row['mean_hop_diameter']:.1f}",
         flush=True,
     )
 
@@ -203,8 +210,8 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     lines = [
         "| controller | n | H | median step [ms] | p95 [ms] | per vehicle [ms] "
         "| per vehicle and iteration [ms] | solver share | DAQP share "
-        "| ADMM iterations | per vehicle | neighbours |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| ADMM iterations | per vehicle | neighbours | hop diameter |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         share = "—" if r["controller"] == "olfati-saber" else f"{100 * r['solver_share']:.0f} %"
@@ -214,7 +221,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             f"| {r['p95_step_ms']:.1f} | {r['per_vehicle_ms']:.2f} "
             f"| {r['per_vehicle_iteration_ms']:.3f} | {share} | {daqp_share} "
             f"| {r['mean_admm_iterations']:.2f} | {r['mean_vehicle_iterations']:.2f} "
-            f"| {r['mean_neighbours']:.2f} |"
+            f"| {r['mean_neighbours']:.2f} | {r['mean_hop_diameter']:.1f} |"
         )
     return "\n".join(lines)
 
@@ -285,6 +292,13 @@ def main() -> None:
     out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     print(markdown(rows))
     print(f"wrote {out}")
+    if args.scaling:
+        timed = f"steps {args.skip}-{steps - 1}" if args.skip else f"first {steps} steps"
+        stop = args.stop or "global"
+        figure = plot_scaling(
+            rows, out.with_suffix(".png"), subtitle=f"{timed}, stop {stop}, {cpu_model()}"
+        )
+        print(f"wrote {figure}")
 
 
 if __name__ == "__main__":

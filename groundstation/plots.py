@@ -27,7 +27,13 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["plot_experiment", "plot_flight_log", "plot_monte_carlo", "tracking_error"]
+__all__ = [
+    "plot_experiment",
+    "plot_flight_log",
+    "plot_monte_carlo",
+    "plot_scaling",
+    "tracking_error",
+]
 
 MONTE_CARLO_KEYS: Final = ("tracking_error", "deviation_energy", "edges")
 """Curves each controller of :func:`plot_monte_carlo` provides (plus optional ``*_std``)."""
@@ -482,6 +488,85 @@ def plot_monte_carlo(
         _legend(ax, len(curves))
         paths.append(_save(fig, Path(out_dir) / f"{prefix}{number}_{key}.png"))
     return paths
+
+
+SCALING_KEYS: Final = ("n", "horizon", "per_vehicle_ms", "mean_admm_iterations")
+"""Fields every row of :func:`plot_scaling` has (``bench_dmpc.py --scaling`` rows)."""
+
+
+def plot_scaling(
+    rows: Sequence[Mapping[str, object]], path: Path, *, subtitle: str | None = None
+) -> Path:
+    """Write the scaling figure: cost per vehicle and ADMM iterations against n.
+
+    Top: median step / n per horizon H (solid) and, where the rows have it, the cost
+    per vehicle and ADMM iteration (dashed). Bottom: ADMM iterations per step per H,
+    with the proximity network's hop diameter (black) where the rows have it.
+
+    Args:
+        rows: One mapping per (n, H) case with at least :data:`SCALING_KEYS`, and
+            optionally ``per_vehicle_iteration_ms``, ``mean_hop_diameter`` and
+            ``max_iterations`` (the cap, drawn dotted).
+        path: The PNG to write (its directory is created if missing).
+        subtitle: A second title line (e.g. which steps were timed).
+
+    Raises:
+        ValueError: No rows, a row without one of :data:`SCALING_KEYS`, or a
+            non-finite value.
+    """
+    if not rows:
+        raise ValueError("no scaling rows to plot")
+    for i, row in enumerate(rows):
+        for key in SCALING_KEYS:
+            if key not in row:
+                raise ValueError(f"scaling row {i} lacks {key!r}")
+            if not np.isfinite(float(row[key])):  # type: ignore[arg-type]
+                raise ValueError(f"scaling row {i}: {key} = {row[key]!r} is not finite")
+
+    def field(row: Mapping[str, object], key: str) -> float:
+        value = row.get(key)
+        return float(value) if value is not None else float("nan")  # type: ignore[arg-type]
+
+    horizons = sorted({int(field(r, "horizon")) for r in rows})
+    colors = _vehicle_colors(len(horizons))
+    fig, (cost, iters) = _figure(2, height_in=7.0)
+    for color, h in zip(colors, horizons, strict=True):
+        mine = sorted(
+            (r for r in rows if int(field(r, "horizon")) == h), key=lambda r: field(r, "n")
+        )
+        n = [field(r, "n") for r in mine]
+        cost.plot(
+            n, [field(r, "per_vehicle_ms") for r in mine], "o-", color=color, label=f"H = {h}"
+        )
+        per_iter = [field(r, "per_vehicle_iteration_ms") for r in mine]
+        if np.isfinite(per_iter).any():
+            cost.plot(n, per_iter, "s--", color=color, ms=4, label=f"H = {h}, per iteration")
+        iters.plot(
+            n, [field(r, "mean_admm_iterations") for r in mine], "o-", color=color, label=f"H = {h}"
+        )
+    first_h = [r for r in rows if int(field(r, "horizon")) == horizons[0]]
+    first_h.sort(key=lambda r: field(r, "n"))
+    diameter = [field(r, "mean_hop_diameter") for r in first_h]
+    if np.isfinite(diameter).any():
+        iters.plot([field(r, "n") for r in first_h], diameter, "k^-", label="hop diameter of (4)")
+    caps = {field(r, "max_iterations") for r in rows}
+    for cap in sorted(c for c in caps if np.isfinite(c)):
+        iters.axhline(cap, color="0.5", ls=":", lw=1.0, label=f"cap {cap:g}")
+    title = "Per-vehicle cost against flock size (constant density)"
+    cost.set_title(title if subtitle is None else f"{title}\n{subtitle}")
+    cost.set_ylabel("per vehicle (ms)")
+    iters.set_ylabel("ADMM iterations / hops")
+    iters.set_xlabel("vehicles n")
+    for ax in (cost, iters):
+        ax.set_xscale("log")
+        ax.minorticks_off()
+        ns = sorted({int(field(r, "n")) for r in rows})
+        ax.set_xticks(ns, [str(v) for v in ns])
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize="small")
+    cost.set_ylim(bottom=0)
+    iters.set_ylim(bottom=0)
+    return _save(fig, Path(path))
 
 
 def plot_experiment(

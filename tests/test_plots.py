@@ -12,7 +12,13 @@ import pytest
 from groundstation.control.params import FlockParams
 from groundstation.control.types import ControlStats, Obstacle, Reference, StepRecord
 from groundstation.log.mcap_log import FlightLog, flight_log_from_records, run_metadata
-from groundstation.plots import plot_experiment, plot_flight_log, plot_monte_carlo, tracking_error
+from groundstation.plots import (
+    plot_experiment,
+    plot_flight_log,
+    plot_monte_carlo,
+    plot_scaling,
+    tracking_error,
+)
 
 
 def flock_log(n: int = 4, dim: int = 2, steps: int = 40, obstacles: int = 1) -> FlightLog:
@@ -139,6 +145,49 @@ def test_plot_monte_carlo_refuses_malformed_curves(tmp_path: Path) -> None:
         plot_monte_carlo({"a": {**good, "edges_std": np.ones(9)}}, t_s, tmp_path)
     with pytest.raises(ValueError, match="no controller"):
         plot_monte_carlo({}, t_s, tmp_path)
+    assert not list(tmp_path.iterdir())
+
+
+def _scaling_rows() -> list[dict[str, float]]:
+    rows = []
+    for h in (10, 15):
+        for n, its, hops in ((10, 1.0, 3.0), (25, 3.0, 6.0), (50, 7.9, 8.0), (100, 10.0, 12.0)):
+            rows.append(
+                {
+                    "n": n,
+                    "horizon": h,
+                    "per_vehicle_ms": 0.07 * h * its,
+                    "per_vehicle_iteration_ms": 0.07 * h,
+                    "mean_admm_iterations": its,
+                    "mean_hop_diameter": hops,
+                    "max_iterations": 10,
+                }
+            )
+    return rows
+
+
+def test_plot_scaling_writes_one_figure(tmp_path: Path) -> None:
+    path = plot_scaling(_scaling_rows(), tmp_path / "sub" / "scaling.png", subtitle="steps 200-249")
+    assert_pngs([path], tmp_path / "sub", ["scaling.png"])
+    # Rows without the optional fields (the older JSON files) plot too.
+    bare = [
+        {k: r[k] for k in ("n", "horizon", "per_vehicle_ms", "mean_admm_iterations")}
+        for r in _scaling_rows()
+    ]
+    assert plot_scaling(bare, tmp_path / "bare.png").stat().st_size > 0
+
+
+def test_plot_scaling_refuses_malformed_rows(tmp_path: Path) -> None:
+    rows = _scaling_rows()
+    del rows[3]["per_vehicle_ms"]
+    with pytest.raises(ValueError, match="row 3 lacks 'per_vehicle_ms'"):
+        plot_scaling(rows, tmp_path / "a.png")
+    rows = _scaling_rows()
+    rows[0]["mean_admm_iterations"] = float("nan")
+    with pytest.raises(ValueError, match="not finite"):
+        plot_scaling(rows, tmp_path / "b.png")
+    with pytest.raises(ValueError, match="no scaling rows"):
+        plot_scaling([], tmp_path / "c.png")
     assert not list(tmp_path.iterdir())
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse.csgraph import shortest_path
 
 from groundstation.control.types import FloatArray
 
@@ -28,3 +29,15 @@ def edges(position_m: FloatArray, r_comm_m: float) -> tuple[tuple[int, int], ...
     adj = adjacency(position_m, r_comm_m)
     ii, jj = np.nonzero(np.triu(adj, 1))
     return tuple((int(i), int(j)) for i, j in zip(ii, jj, strict=True))
+
+
+def hop_diameter(position_m: FloatArray, r_comm_m: float) -> int:
+    """Most hops between two connected vehicles of the proximity network (4).
+
+    Consensus (23) moves a plan one hop per ADMM iteration, so this is how many
+    iterations it takes news to cross the flock. Pairs in different components do not
+    count; 0 for a flock without edges.
+    """
+    hops = shortest_path(adjacency(position_m, r_comm_m), unweighted=True, directed=False)
+    finite = hops[np.isfinite(hops)]
+    return int(finite.max()) if finite.size else 0

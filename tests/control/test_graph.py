@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from groundstation.control.graph import adjacency, edges, neighbour_sets
+from groundstation.control.graph import adjacency, edges, hop_diameter, neighbour_sets
 
 
 def test_edge_at_exactly_r_c_is_not_an_edge() -> None:
@@ -65,3 +65,12 @@ def test_network_matches_the_definition(q: np.ndarray, r_c: float) -> None:
     assert from_sets == set(expected_edges)
     adj = adjacency(q, r_c)
     np.testing.assert_array_equal(adj, adj.T)
+
+
+def test_hop_diameter_of_a_chain_and_of_two_components() -> None:
+    chain = np.array([[5.0 * i, 0.0] for i in range(6)])  # 5 m apart, r_c = 7 m
+    assert hop_diameter(chain, 7.0) == 5
+    assert hop_diameter(chain, 11.0) == 3  # every second vehicle is a neighbour too
+    apart = np.vstack([chain[:3], chain[:2] + np.array([100.0, 0.0])])  # a 3-chain and a pair
+    assert hop_diameter(apart, 7.0) == 2
+    assert hop_diameter(np.array([[0.0, 0.0], [50.0, 0.0]]), 7.0) == 0
