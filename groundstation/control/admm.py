@@ -162,8 +162,9 @@ STRUCTURES_KEPT = 6
 """Member counts of P_i whose structure and workspace a local controller keeps.
 
 A vehicle's neighbour count moves by one or two from step to step, and the warm plan
-always uses the count 1 (measured on the paper scenario: the same inputs and step
-time as an unbounded cache)."""
+always uses the count 1. On the paper scenario no controller evicts one (35 workspaces
+over 300 steps, as with an unbounded cache); a flock that piles up would otherwise
+hold one problem of every size up to n per vehicle (docs/benchmarks.md, "Memory")."""
 
 
 class LocalController:
