@@ -698,6 +698,8 @@ class Station:
     def _flock(self, duration_s: float) -> None:
         assert self._dmpc is not None  # started by fly(), since the sequence flocks
         self._dmpc.reset()  # a fresh start for every flocking step
+        for v in self._vehicles:
+            v.last_result_s = None  # the controller timeout counts from this step's start
         if self._dmpc.fallback_reason:
             self._progress(f"warning: {self._dmpc.fallback_reason}; those controllers run here")
         self._flock_start = self._clock()
@@ -762,7 +764,14 @@ class Station:
                 else:
                     time.sleep(wait)  # landing: keep the schedule, ignore stop requests
 
-    def _views(self, now: float) -> dict[str, VehicleView]:
+    def _views(self, now: float, *, control: bool = False) -> dict[str, VehicleView]:
+        """What the supervisor sees of each vehicle this cycle.
+
+        A vehicle counts as controlled (its controller must produce results within
+        ``controller_timeout_s``) only in control cycles: one that reached the takeoff
+        altitude hovers on its hover setpoint while the others climb, or while the
+        station waits for the operator, and no controller is asked for it then.
+        """
         views: dict[str, VehicleView] = {}
         for v in self._vehicles:
             tel = v.bridge.telemetry()
@@ -775,7 +784,7 @@ class Station:
                 tel,
                 ControllerHealth(v.last_result_s, v.error, v.fallback_streak),
                 flying,
-                controlled=v.status == Status.FLOCKING and not self._paused,
+                controlled=control and v.status == Status.FLOCKING and not self._paused,
             )
         return views
 
@@ -787,7 +796,7 @@ class Station:
 
     def _cycle(self, now: float, deadline: float, control: bool) -> None:
         self._drain_operator()
-        views = self._views(now)
+        views = self._views(now, control=control)
         self._apply(self.supervisor.evaluate(now, views))
         self._update_landed(views)
         if control:
