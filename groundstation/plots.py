@@ -557,10 +557,10 @@ def plot_scaling(
     cost.set_ylabel("per vehicle (ms)")
     iters.set_ylabel("ADMM iterations / hops")
     iters.set_xlabel("vehicles n")
+    ns = sorted({int(field(r, "n")) for r in rows})
     for ax in (cost, iters):
         ax.set_xscale("log")
         ax.minorticks_off()
-        ns = sorted({int(field(r, "n")) for r in rows})
         ax.set_xticks(ns, [str(v) for v in ns])
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize="small")

@@ -204,16 +204,16 @@ class LocalController:
         r_sep[0] = r_plan - alpha_m  # (14): relaxed at the first predicted step
         self._r_sep = tuple(r_sep)
         self._backend: Backend = backend
-        # By member count, most recently used last; at most STRUCTURES_KEPT of each.
-        self._structures: OrderedDict[int, ProblemStructure] = OrderedDict()
-        self._workspaces: OrderedDict[int, QpWorkspace] = OrderedDict()
+        # (structure, workspace) by member count, most recently used last; at most
+        # STRUCTURES_KEPT of them.
+        self._cache: OrderedDict[int, tuple[ProblemStructure, QpWorkspace]] = OrderedDict()
         self.reset()
 
     def reset(self) -> None:
         """Forget plans, multipliers and warm starts."""
         self._own_inputs: FloatArray | None = None  # u_ii of the plan applied last, (H, m)
         self._previous_lam: dict[int, FloatArray] = {}
-        for ws in self._workspaces.values():
+        for _, ws in self._cache.values():
             ws.reset()
         self._k = -1
         self._members: tuple[int, ...] = (self.vehicle,)
@@ -226,37 +226,39 @@ class LocalController:
         workspaces: the matrices of P_i grow with the square of the member count, so a
         controller that saw every count of a flock packed together would hold them all.
         """
-        st = self._structures.get(members)
-        if st is not None:
-            self._structures.move_to_end(members)
-            self._workspaces.move_to_end(members)
-        else:
-            st = ProblemStructure(
-                model=self._model,
-                terminal=self._terminal,
-                horizon=self._flock.horizon,
-                weights=(float(self._n - 1),) + (1.0,) * (members - 1),
-                rho=self._admm.rho,
-                pairs=tuple((0, b) for b in range(1, members)),
-                max_speed_mps=self._flock.max_speed_mps,
-                input_bounds_mps2=self._input_bounds,
-                r_sep_m=self._r_sep,
-                polygon_sides=self._flock.polygon_sides,
-                split_separation=self._admm.separation == "split",
-                own_half=self._admm.separation == "coupled+own",
-                relax_from_step=1,  # the warm plan is a feasible point of P_i
-            )
-            self._structures[members] = st
-            self._workspaces[members] = flock_workspace(self._backend, self._flock.r_sep_m)
-            while len(self._structures) > STRUCTURES_KEPT:
-                self._structures.popitem(last=False)
-                self._workspaces.popitem(last=False)
-        return st
+        return self._cached(members)[0]
+
+    def _cached(self, members: int) -> tuple[ProblemStructure, QpWorkspace]:
+        """The structure of P_i with ``members`` vehicles and its workspace (LRU)."""
+        cached = self._cache.get(members)
+        if cached is not None:
+            self._cache.move_to_end(members)
+            return cached
+        st = ProblemStructure(
+            model=self._model,
+            terminal=self._terminal,
+            horizon=self._flock.horizon,
+            weights=(float(self._n - 1),) + (1.0,) * (members - 1),
+            rho=self._admm.rho,
+            pairs=tuple((0, b) for b in range(1, members)),
+            max_speed_mps=self._flock.max_speed_mps,
+            input_bounds_mps2=self._input_bounds,
+            r_sep_m=self._r_sep,
+            polygon_sides=self._flock.polygon_sides,
+            split_separation=self._admm.separation == "split",
+            own_half=self._admm.separation == "coupled+own",
+            relax_from_step=1,  # the warm plan is a feasible point of P_i
+        )
+        cached = (st, flock_workspace(self._backend, self._flock.r_sep_m))
+        self._cache[members] = cached
+        while len(self._cache) > STRUCTURES_KEPT:
+            self._cache.popitem(last=False)
+        return cached
 
     @property
     def cached_member_counts(self) -> tuple[int, ...]:
         """Member counts whose structure is cached, least recently used first."""
-        return tuple(self._structures)
+        return tuple(self._cache)
 
     # -- phase 0 -------------------------------------------------------------------------
     def warm_plan(
@@ -383,8 +385,8 @@ class LocalController:
         """Solve P_i and return x_ji for each neighbour j."""
         self._iteration += 1
         d = len(self._members)
-        st = self.structure(d)
-        sol = self._workspaces[d].solve(self.current_qp(), hint=self._hint)
+        st, workspace = self._cached(d)
+        sol = workspace.solve(self.current_qp(), hint=self._hint)
         self._solver_ms += sol.solve_ms
         self._solves += 1
         if sol.solved and sol.u is not None:

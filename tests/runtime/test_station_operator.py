@@ -55,8 +55,7 @@ def test_an_operator_steps_through_the_mission_and_acts_on_the_flock() -> None:
             # The operator takes their time: hovering at altitude while the station waits is
             # not a controller failure, however long it lasts.
             wait_s = 3.0 * mission.interlocks.controller_timeout_s
-            time.sleep(wait_s)
-            snap = _until(station, lambda s: s.t_s > snap.t_s + wait_s, 5)
+            snap = _until(station, lambda s: s.t_s > snap.t_s + wait_s, wait_s + 5)
             assert snap.phase == "ready: flock"
             assert all(v.status == "flocking" and v.action == "NONE" for v in snap.vehicles), [
                 (e.vehicle_id, e.kind, e.detail) for e in snap.events
