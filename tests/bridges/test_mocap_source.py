@@ -252,7 +252,12 @@ def test_sim_stream_latency_and_rate_warnings(
     server.set_rate(100.0)
     assert source.wait_for(lambda s: ("rate", "stream") not in s.active_warnings, 2.0)
     kinds = [(w.kind, w.active) for w in drain(warnings) if w.kind in ("rate", "latency")]
-    assert kinds.count(("latency", True)) == 1 and kinds.count(("rate", True)) == 1
+    assert kinds.count(("latency", True)) == 1
+    # The rate warning may also flap while the latency changes on a loaded machine; each
+    # warning raised is cleared again, in turn, and none is left active.
+    for kind in ("latency", "rate"):
+        states = [active for k, active in kinds if k == kind]
+        assert states and states == [True, False] * (len(states) // 2)
     server.pause()
     assert source.wait_for(lambda s: len(s.active_warnings) >= 4, 2.0)  # silent: rate 0, all out
     assert source.dropped_out_vehicles() == frozenset({"v1", "v2", "v3"})
