@@ -22,12 +22,35 @@ a fence that does not contain the start positions is a
                      altitude_min_m, altitude_max_m
     [interlocks]     InterlockConfig fields; [interlocks.actions] kind = "hold" | ...
     [signing]        key_hex (64 hex digits) or key_file (a file of 32 bytes or hex)
+    [world]          origin_lla = [lat_deg, lon_deg, alt_amsl_m] or anchor = "v1";
+                     share_origin (bool, default true), start_tolerance_m (default 1)
     [[vehicles]]     id, address (pymavlink connection string), sysid, start_m,
                      bridge ("mavlink"), autopilot ("ardupilot" | "px4")
     [[sequence]]     action = connect | prearm | arm | takeoff (altitude_m) |
                      flock (duration_s) | land; default: all six in that order
 
 Positions are world ENU metres; ``start_m`` is where each vehicle stands before takeoff.
+
+The world frame ([world])
+-------------------------
+Every autopilot reports its position about its own EKF origin (ArduCopter sets it from its
+own GPS some 19 s after boot, PX4 at its home); the station flies them all in one world
+frame, ENU about a geodetic *world origin*, which the mission names in one of two ways:
+
+* ``origin_lla = [lat, lon, alt_amsl]``: the world origin itself (WGS-84 degrees, metres
+  above mean sea level). Each vehicle then stands wherever it is: pre-arm checks that it is
+  within ``start_tolerance_m`` of its ``start_m``.
+* ``anchor = "v1"``: the world origin is placed so that vehicle v1's EKF origin lies at
+  v1's ``start_m`` (z = 0 at its origin's altitude); the station learns it from v1 when
+  the flight begins. This is the default (with the first MAVLink vehicle) when the
+  mission names no ``origin_lla``, so a mission written without [world] flies as before.
+
+``share_origin`` (default true) lets a bridge give a vehicle that has no EKF origin yet
+the world's (SET_GPS_GLOBAL_ORIGIN, e.g. a vehicle without GPS); a vehicle that already
+has an origin keeps it (the bridge converts from it). With ``pose_source = "mocap"`` the
+world frame is the mocap frame: poses come from mocap, an anchor is refused, and
+``origin_lla`` (or :data:`~groundstation.geodesy.DEFAULT_WORLD_ORIGIN`) is only the origin
+given to the vehicles that need one.
 """
 
 from __future__ import annotations
@@ -47,6 +70,7 @@ from groundstation.config import TomlParser, dataclass_values, kind_of, parse_to
 from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.control.types import Obstacle, Reference, frozen_array
 from groundstation.errors import ConfigError
+from groundstation.geodesy import GeodesyError, GeodeticPoint
 from groundstation.safety.choke import VehicleLimits
 from groundstation.safety.fence import Geofence
 from groundstation.safety.monitors import KINDS, Action, InterlockConfig
@@ -69,6 +93,7 @@ _TOP = (
     "interlocks",
     "signing",
     "mocap",
+    "world",
     "vehicles",
     "sequence",
 )
@@ -87,6 +112,10 @@ _STEP_KEYS = ("action", "altitude_m", "duration_s")
 _REFERENCE_KEYS = ("position_m", "velocity_mps", "waypoints_m")
 _FENCE_KEYS = ("min_m", "max_m", "polygon_m", "altitude_min_m", "altitude_max_m")
 _SIGNING_KEYS = ("key_hex", "key_file")
+_WORLD_KEYS = ("origin_lla", "anchor", "share_origin", "start_tolerance_m")
+DEFAULT_START_TOLERANCE_M = 1.0
+"""Pre-arm's default horizontal tolerance between a vehicle's world position and its
+start_m (m): GPS-based EKF origins of vehicles side by side agree to a few decimetres."""
 _ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
 
 
@@ -171,6 +200,27 @@ class MocapSettings:
     rotation_yaw_deg: float = 0.0
     translation_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     forward_to_vehicles: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class WorldSettings:
+    """The [world] table: what the world frame is (see the module docstring).
+
+    Attributes:
+        origin: The world origin, or None when an anchor vehicle defines it.
+        anchor: The vehicle whose EKF origin lies at its ``start_m``, or None when
+            ``origin`` is given (or there is no MAVLink vehicle). The loader fills in the
+            default: the first MAVLink vehicle when the mission names no origin.
+        share_origin: Give vehicles without an EKF origin the world's
+            (SET_GPS_GLOBAL_ORIGIN).
+        start_tolerance_m: Pre-arm refuses a vehicle whose world position is farther
+            than this from its ``start_m`` horizontally, m.
+    """
+
+    origin: GeodeticPoint | None = None
+    anchor: str | None = None
+    share_origin: bool = True
+    start_tolerance_m: float = DEFAULT_START_TOLERANCE_M
 
 
 @dataclass(frozen=True, slots=True)
@@ -261,6 +311,7 @@ class Mission:
         sequence: What to do, in order.
         signing_key: 32-byte MAVLink 2 signing key, or None.
         source: The file it came from.
+        world: The [world] table: the world origin or the anchor vehicle.
     """
 
     settings: MissionSettings
@@ -277,6 +328,7 @@ class Mission:
     source: str = "<mission>"
     mocap: MocapSettings | None = None
     tracked_obstacles: tuple[TrackedObstacle, ...] = ()
+    world: WorldSettings = field(default_factory=WorldSettings)
 
     @property
     def takeoff_altitude_m(self) -> float:
@@ -369,6 +421,7 @@ def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
     bodies = [v.body for v in vehicles] + [t.body for t in tracked]
     if len(set(bodies)) != len(bodies):
         raise p.fail("obstacles", f"rigid-body names must be distinct, got {bodies}")
+    world = _world(p, root.get("world", {}), vehicles, settings.pose_source)
     return Mission(
         settings=settings,
         flock=flock,
@@ -384,6 +437,7 @@ def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
         source=source,
         mocap=mocap,
         tracked_obstacles=tracked,
+        world=world,
     )
 
 
@@ -588,6 +642,51 @@ def _mocap(p: TomlParser, raw: object) -> MocapSettings:
     return MocapSettings(system, address, **values)
 
 
+def _world(
+    p: TomlParser, raw: object, vehicles: tuple[VehicleSpec, ...], pose_source: str
+) -> WorldSettings:
+    table = p.table(raw, "world")
+    p.no_unknown(table, _WORLD_KEYS, "world")
+    if "origin_lla" in table and "anchor" in table:
+        raise p.fail("world", "give either origin_lla or anchor, not both")
+    origin = None
+    if "origin_lla" in table:
+        lla = p.vector(table["origin_lla"], 3, "world.origin_lla")
+        try:
+            origin = GeodeticPoint(float(lla[0]), float(lla[1]), float(lla[2]))
+        except GeodesyError as e:
+            raise p.fail("world.origin_lla", f"not a place on Earth: {e}") from e
+    mavlink = [v for v in vehicles if v.bridge == "mavlink"]
+    anchor = None
+    if "anchor" in table:
+        anchor = p.string(table["anchor"], "world.anchor")
+        if pose_source == "mocap":
+            raise p.fail(
+                "world.anchor",
+                'with mission.pose_source = "mocap" the world frame is the mocap frame: '
+                "give origin_lla (the origin shared with the vehicles) or nothing",
+            )
+        spec = next((v for v in vehicles if v.vehicle_id == anchor), None)
+        if spec is None:
+            ids = ", ".join(v.vehicle_id for v in vehicles)
+            raise p.fail("world.anchor", f"{anchor!r} is not a vehicle of the mission ({ids})")
+        if spec.bridge != "mavlink":
+            raise p.fail(
+                "world.anchor", f"{anchor!r} is a {spec.bridge} vehicle: it has no EKF origin"
+            )
+    elif origin is None and pose_source != "mocap" and mavlink:
+        anchor = mavlink[0].vehicle_id
+    share = True
+    if "share_origin" in table:
+        share = p.boolean(table["share_origin"], "world.share_origin")
+    tolerance = DEFAULT_START_TOLERANCE_M
+    if "start_tolerance_m" in table:
+        tolerance = p.number(table["start_tolerance_m"], "world.start_tolerance_m")
+        if not tolerance > 0.0:
+            raise p.fail("world.start_tolerance_m", f"must be > 0, got {tolerance:g}")
+    return WorldSettings(origin, anchor, share, tolerance)
+
+
 def _fence(p: TomlParser, raw: object) -> Geofence:
     table = p.table(raw, "geofence")
     p.no_unknown(table, _FENCE_KEYS, "geofence")
@@ -712,6 +811,7 @@ __all__ = [
     "Step",
     "TrackedObstacle",
     "VehicleSpec",
+    "WorldSettings",
     "builtin_missions",
     "load_mission",
     "mission_from_mapping",
