@@ -196,9 +196,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from groundstation.log.mcap_log import run_metadata
     from groundstation.missions import resolve_mission
+    from groundstation.runtime.autopilot_sitl import AutopilotSitlProcess, start_sitl
     from groundstation.runtime.compose import make_bridges, make_pose_source
     from groundstation.runtime.logsink import LogSink
-    from groundstation.runtime.sitl import start_obstacle_with_flock, start_simulation
+    from groundstation.runtime.sitl import start_obstacle_with_flock
     from groundstation.runtime.station import Station
 
     out = _console()
@@ -216,9 +217,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
     log = None
     poses = None
     try:
-        if args.sitl:
+        if args.sitl == "sim":
             out.print(f"starting {len(mission.vehicles)} simulated vehicles")
-            sitl = start_simulation(mission, extra_args=args.sitl_arg or ())
+        elif args.sitl is not None:
+            out.print(f"starting {len(mission.vehicles)} real {args.sitl} SITL instances")
+        if args.sitl is not None:
+            sitl = start_sitl(mission, args.sitl, extra_args=args.sitl_arg or ())
+        if isinstance(sitl, AutopilotSitlProcess):
+            for vid, (sysid, address, home, workdir) in sitl.vehicles.items():
+                out.print(
+                    escape(f"{vid}: sysid {sysid} on {address}, home {home}, logs in {workdir}")
+                )
         if args.log is not None:
             log = LogSink(
                 args.log,
@@ -410,6 +419,28 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_sitl_arguments(p: argparse.ArgumentParser) -> None:
+    """``--sitl [sim|ardupilot|px4]`` and ``--sitl-arg`` of ``run`` and ``tui``."""
+    from groundstation.runtime.autopilot_sitl import SITL_KINDS
+
+    p.add_argument(
+        "--sitl",
+        nargs="?",
+        const="sim",
+        default=None,
+        choices=SITL_KINDS,
+        help="start what stands in for the mission's vehicles: the project's simulated "
+        "vehicles (plain --sitl), or real ArduCopter / PX4 SITL instances (--sitl ardupilot, "
+        "--sitl px4: ARDUPILOT_SITL / PX4_SITL, else ../shared/ beside the project)",
+    )
+    p.add_argument(
+        "--sitl-arg",
+        action="append",
+        default=None,
+        help="pass an option to what --sitl starts (e.g. --sitl-arg=--fast-boot)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``groundstation`` command."""
     parser = argparse.ArgumentParser(
@@ -425,12 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="sitl-10",
         help="mission TOML file or built-in mission name (default: sitl-10)",
     )
-    p.add_argument(
-        "--sitl", action="store_true", help="start the mission's vehicles as simulated vehicles"
-    )
-    p.add_argument(
-        "--sitl-arg", action="append", default=None, help="pass an option to the simulator"
-    )
+    _add_sitl_arguments(p)
     p.add_argument("--log", type=Path, default=None, help="write the flight as an MCAP file")
     p.set_defaults(func=_cmd_run)
 
@@ -479,8 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--replay", type=Path, default=None, help="replay this MCAP log instead")
     p.add_argument("--paused", action="store_true", help="replay: start paused")
-    p.add_argument("--sitl", action="store_true", help="start the mission's vehicles simulated")
-    p.add_argument("--sitl-arg", action="append", default=None, help="an option for the simulator")
+    _add_sitl_arguments(p)
     p.add_argument("--log", type=Path, default=None, help="write the flight as an MCAP file")
     p.set_defaults(func=_cmd_tui)
 

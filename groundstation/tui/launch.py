@@ -82,11 +82,14 @@ def run_replay(log_path: Path, *, mission: str | None = None, paused: bool = Fal
 def run_live(
     mission_name: str,
     *,
-    sitl: bool = False,
+    sitl: str | None = None,
     sitl_args: Sequence[str] = (),
     log_path: Path | None = None,
 ) -> FlightSummary | None:
     """Fly a mission with the dashboard; returns the flight summary (None if not flown).
+
+    ``sitl`` starts what stands in for the vehicles first (``"sim"``, ``"ardupilot"``,
+    ``"px4"``: :func:`~groundstation.runtime.autopilot_sitl.start_sitl`), None nothing.
 
     Raises:
         GroundStationError: The station does not offer the operator interface, the
@@ -94,9 +97,10 @@ def run_live(
     """
     from groundstation.log.mcap_log import run_metadata
     from groundstation.missions import resolve_mission
+    from groundstation.runtime.autopilot_sitl import start_sitl
     from groundstation.runtime.compose import make_bridges, make_pose_source
     from groundstation.runtime.logsink import LogSink
-    from groundstation.runtime.sitl import start_obstacle_with_flock, start_simulation
+    from groundstation.runtime.sitl import start_obstacle_with_flock
     from groundstation.runtime.station import Station
     from groundstation.tui.app import DashboardApp, FlightEnded
     from groundstation.tui.live import LiveSource
@@ -110,7 +114,7 @@ def run_live(
         )
     mission = resolve_mission(mission_name)
     stop = threading.Event()
-    sim = start_simulation(mission, extra_args=list(sitl_args)) if sitl else None
+    sim = start_sitl(mission, sitl, extra_args=list(sitl_args)) if sitl else None
     log = None
     poses = None
     try:

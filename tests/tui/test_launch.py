@@ -22,7 +22,9 @@ def test_the_parser_knows_tui_and_export() -> None:
     args = build_parser().parse_args(["tui", "--replay", "run.mcap", "--paused"])
     assert (args.replay, args.paused, args.mission) == (Path("run.mcap"), True, None)
     args = build_parser().parse_args(["tui", "examples/sitl-4.toml", "--sitl"])
-    assert (args.mission, args.sitl, args.replay) == ("examples/sitl-4.toml", True, None)
+    assert (args.mission, args.sitl, args.replay) == ("examples/sitl-4.toml", "sim", None)
+    args = build_parser().parse_args(["tui", "examples/ardupilot-3.toml", "--sitl", "ardupilot"])
+    assert args.sitl == "ardupilot"
     args = build_parser().parse_args(["export", "run.mcap", "--csv", "out"])
     assert (args.log, args.csv, args.scene) == (Path("run.mcap"), Path("out"), False)
 
