@@ -69,8 +69,16 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal, TextIO, cast
 
+import numpy as np
+
 from groundstation.errors import ConfigError, GroundStationError
-from groundstation.geodesy import DEFAULT_WORLD_ORIGIN, GeodeticPoint, enu_to_geodetic
+from groundstation.geodesy import (
+    DEFAULT_WORLD_ORIGIN,
+    FloatArray,
+    GeodeticPoint,
+    enu_to_geodetic,
+    geodetic_to_enu,
+)
 from groundstation.missions import Mission, resolve_mission
 from groundstation.runtime.sitl import SimProcess, SitlError
 
@@ -1676,6 +1684,101 @@ def read_positions(
     return out
 
 
+REPORT_GRID_S = 0.05
+"""Step of the common time grid onto which :func:`reported_flight` interpolates the
+vehicles' GLOBAL_POSITION_INT reports (they arrive at 20 Hz, each on its own clock)."""
+
+
+@dataclass(frozen=True, slots=True)
+class ReportedFlight:
+    """A time window of a flight as the autopilots themselves reported it (their
+    GLOBAL_POSITION_INT on the monitors' links), in the world frame.
+
+    Attributes:
+        vehicles: The vehicle ids, in order.
+        start_wall_s: Unix time of the window's start.
+        t_s: (K,) grid times from the start, s.
+        position_enu_m: (K, n, 3) world ENU positions, linearly interpolated.
+        speed_mps: (n,) the highest horizontal speed each reported in the window.
+        reports: (n,) reports in the window per vehicle.
+    """
+
+    vehicles: tuple[str, ...]
+    start_wall_s: float
+    t_s: FloatArray
+    position_enu_m: FloatArray
+    speed_mps: FloatArray
+    reports: tuple[int, ...]
+
+    def separations_m(self) -> FloatArray:
+        """(K,) the smallest horizontal distance between two vehicles at each grid time."""
+        xy = self.position_enu_m[:, :, :2]
+        n = xy.shape[1]
+        if n < 2:
+            return np.full(xy.shape[0], np.inf)
+        i, j = np.triu_indices(n, 1)
+        return np.linalg.norm(xy[:, i] - xy[:, j], axis=2).min(axis=1)
+
+    def closest(self) -> tuple[float, str, str, float]:
+        """(distance m, vehicle, vehicle, time s from the start) of the closest approach."""
+        xy = self.position_enu_m[:, :, :2]
+        best = (math.inf, "", "", math.nan)
+        for a in range(len(self.vehicles)):
+            for b in range(a + 1, len(self.vehicles)):
+                d = np.linalg.norm(xy[:, a] - xy[:, b], axis=1)
+                k = int(np.argmin(d))
+                if d[k] < best[0]:
+                    best = (float(d[k]), self.vehicles[a], self.vehicles[b], float(self.t_s[k]))
+        return best
+
+    @property
+    def top_speed_mps(self) -> float:
+        """The highest horizontal speed any vehicle reported, m/s."""
+        return float(max(self.speed_mps)) if len(self.speed_mps) else math.nan
+
+
+def reported_flight(
+    workdirs: Mapping[str, Path],
+    origin: GeodeticPoint,
+    since_wall_s: float,
+    until_wall_s: float,
+) -> ReportedFlight:
+    """The autopilots' own account of ``[since_wall_s, until_wall_s]`` (Unix times).
+
+    Args:
+        workdirs: Each vehicle's working directory (its ``reports.jsonl``), by id.
+        origin: The world origin (positions are ENU about it).
+        since_wall_s: Start of the window.
+        until_wall_s: End of the window.
+
+    Raises:
+        AutopilotSitlError: A vehicle with fewer than two reports in the window.
+    """
+    grid = np.arange(since_wall_s, until_wall_s, REPORT_GRID_S)
+    tracks, speeds, counts = [], [], []
+    for vid, workdir in workdirs.items():
+        # one report either side of the window, so the grid's ends interpolate
+        reports = read_positions(workdir, since_wall_s - 1.0, until_wall_s + 1.0)
+        inside = [r for r in reports if since_wall_s <= r.wall_s <= until_wall_s]
+        if len(reports) < 2 or not inside:
+            raise AutopilotSitlError(
+                f"{vid}: {len(reports)} GLOBAL_POSITION_INT reports in the window"
+            )
+        t = np.array([r.wall_s for r in reports])
+        enu = np.array([geodetic_to_enu(r.place, origin) for r in reports])
+        tracks.append(np.stack([np.interp(grid, t, enu[:, c]) for c in range(3)], axis=1))
+        speeds.append(max(r.horizontal_speed_mps for r in inside))
+        counts.append(len(inside))
+    return ReportedFlight(
+        vehicles=tuple(workdirs),
+        start_wall_s=since_wall_s,
+        t_s=grid - since_wall_s,
+        position_enu_m=np.stack(tracks, axis=1),
+        speed_mps=np.array(speeds),
+        reports=tuple(counts),
+    )
+
+
 # --------------------------------------------------------------------------- the child process
 
 _ARITY = {
@@ -2046,6 +2149,7 @@ __all__ = [
     "private_network_missing",
     "read_positions",
     "read_reports",
+    "reported_flight",
     "start_sitl",
     "world_origin",
 ]
