@@ -28,6 +28,13 @@ Behaviour a client must know (all times are vehicle time since boot, seconds):
   ``MAV_RESULT_DENIED`` (malformed parameters), each with a STATUSTEXT.
 * Retries (same command and parameters, ``confirmation`` > 0) of mode, arm, takeoff
   and land commands are answered with the first result without running them again.
+* Parameters (PARAM_REQUEST_READ by name or index, PARAM_REQUEST_LIST, PARAM_SET) are
+  those of :data:`PARAMETER_TABLES` with the real stacks' defaults and types; an unknown
+  name gets no answer, as from both real stacks.
+* SETUP_SIGNING installs a key at once (refused while armed, with ArduPilot's
+  STATUSTEXT); from then on everything is signed and only traffic signed with the key is
+  obeyed. The vehicle's one link behaves like ArduPilot's SERIAL1 and up: ArduPilot's
+  first MAVLink channel (SERIAL0, USB) obeys unsigned traffic even with a key.
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ import queue
 import random
 import select
 import socket
+import struct
 import sys
 import threading
 import time
@@ -88,6 +96,8 @@ SIGNING_EPOCH_UNIX_S = 1420070400
 COMMAND_CACHE_S = 10.0
 """How long a command result is kept to answer retries of it."""
 SIGNING_NOTICE = "Rejected unsigned or badly signed MAVLink"
+SIGNING_TIMESTAMP_ADVANCE = 60 * 100_000
+"""ArduPilot starts signing a minute past a new key's initial timestamp (10 µs units)."""
 
 # type_mask bits of SET_POSITION_TARGET_LOCAL_NED (1 = ignore the field).
 _MASK_POS = 0b000000000111
@@ -214,19 +224,94 @@ _KINDS_BY_USE = {
     (True, True, True): _Kind.POS_VEL_ACC,
 }
 
-_PARAM_DEFAULTS: tuple[tuple[str, float], ...] = (
-    ("SYSID_THISMAV", 1.0),
-    ("GUID_TIMEOUT", GUID_TIMEOUT_S),
-    ("DISARM_DELAY", AUTO_DISARM_DELAY_S),
-    ("WPNAV_SPEED", 500.0),
-    ("WPNAV_ACCEL", 300.0),
-    ("PILOT_SPEED_UP", MAX_CLIMB_RATE_MPS * 100.0),
-    ("PILOT_SPEED_DN", MAX_DESCENT_RATE_MPS * 100.0),
-    ("LAND_SPEED", LAND_DESCENT_RATE_MPS * 100.0),
-    ("FS_GCS_ENABLE", 0.0),
+_INT8 = mavlink2.MAV_PARAM_TYPE_INT8
+_INT16 = mavlink2.MAV_PARAM_TYPE_INT16
+_INT32 = mavlink2.MAV_PARAM_TYPE_INT32
+_REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
+
+ARDUCOPTER_PARAMETERS: tuple[tuple[str, float, int], ...] = (
+    ("MAV_SYSID", 1.0, _INT16),
+    ("MAV_GCS_SYSID", 255.0, _INT16),
+    ("FS_GCS_ENABLE", 0.0, _INT8),
+    ("FS_GCS_TIMEOUT", 5.0, _REAL32),
+    ("FS_OPTIONS", 16.0, _INT32),
+    ("GUID_TIMEOUT", GUID_TIMEOUT_S, _REAL32),
+    ("DISARM_DELAY", AUTO_DISARM_DELAY_S, _INT8),
+    ("FENCE_ENABLE", 0.0, _INT8),
+    ("FENCE_TYPE", 7.0, _INT8),
+    ("FENCE_ACTION", 1.0, _INT8),
+    ("FENCE_ALT_MAX", 100.0, _REAL32),
+    ("FENCE_RADIUS", 150.0, _REAL32),
+    ("FENCE_MARGIN", 2.0, _REAL32),
+    ("WPNAV_SPEED", 1000.0, _REAL32),
+    ("WPNAV_ACCEL", 250.0, _REAL32),
+    ("WPNAV_SPEED_UP", MAX_CLIMB_RATE_MPS * 100.0, _REAL32),
+    ("WPNAV_SPEED_DN", MAX_DESCENT_RATE_MPS * 100.0, _REAL32),
+    ("PSC_JERK_XY", 5.0, _REAL32),
+    ("ANGLE_MAX", 3000.0, _INT16),
+    ("PILOT_SPEED_UP", 250.0, _INT16),
+    ("PILOT_SPEED_DN", 0.0, _INT16),
+    ("LAND_SPEED", LAND_DESCENT_RATE_MPS * 100.0, _INT16),
 )
-"""Parameters the vehicle answers (all REAL32). GUID_TIMEOUT (s) and DISARM_DELAY (s)
-take effect when set; SYSID_THISMAV is read-only; the rest are informational."""
+"""(name, default, MAV_PARAM_TYPE) of the parameters an ArduCopter personality answers:
+ArduCopter 4.7.0-dev SITL's defaults (with copter.parm) as read from the real SITL
+(docs/autopilots.md). GUID_TIMEOUT (s) and DISARM_DELAY (s) take effect when set;
+WPNAV_SPEED and WPNAV_ACCEL start at the vehicle's own ``max_speed_mps`` and
+``max_accel_mps2`` (its physics); MAV_SYSID is read-only; the rest are informational."""
+
+PX4_PARAMETERS: tuple[tuple[str, float, int], ...] = (
+    ("MAV_SYS_ID", 1.0, _INT32),
+    ("COM_OF_LOSS_T", 1.0, _REAL32),
+    ("COM_OBL_RC_ACT", 0.0, _INT32),
+    ("NAV_DLL_ACT", 0.0, _INT32),
+    ("COM_DL_LOSS_T", 10.0, _INT32),
+    ("NAV_RCL_ACT", 2.0, _INT32),
+    ("GF_ACTION", 2.0, _INT32),
+    ("GF_MAX_HOR_DIST", 0.0, _REAL32),
+    ("GF_MAX_VER_DIST", 0.0, _REAL32),
+    ("MPC_XY_VEL_MAX", 12.0, _REAL32),
+    ("MPC_ACC_HOR", 3.0, _REAL32),
+    ("MPC_TILTMAX_AIR", 45.0, _REAL32),
+    ("MPC_Z_VEL_MAX_UP", 3.0, _REAL32),
+    ("MPC_Z_VEL_MAX_DN", 1.5, _REAL32),
+)
+"""The same for a PX4 personality: PX4 v1.16.2 SIH's defaults as read from the real SITL.
+PX4 sends integer parameters bytewise in PARAM_VALUE's float (see :func:`param_wire_value`)."""
+
+PARAMETER_TABLES: dict[str, tuple[tuple[str, float, int], ...]] = {
+    "ardupilot": ARDUCOPTER_PARAMETERS,
+    "px4": PX4_PARAMETERS,
+}
+_SYSID_PARAMETERS = frozenset({"MAV_SYSID", "MAV_SYS_ID"})
+_INT_TYPE_FORMATS = {
+    mavlink2.MAV_PARAM_TYPE_UINT8: "<B",
+    _INT8: "<b",
+    mavlink2.MAV_PARAM_TYPE_UINT16: "<H",
+    _INT16: "<h",
+    mavlink2.MAV_PARAM_TYPE_UINT32: "<I",
+    _INT32: "<i",
+}
+
+
+def param_wire_value(autopilot: str, param_type: int, value: float) -> float:
+    """The float that PARAM_VALUE carries for ``value``.
+
+    ArduPilot casts (5 -> 5.0); PX4 copies an integer's bytes into the float (10 ->
+    1.4e-44, the float whose bit pattern is 10).
+    """
+    fmt = _INT_TYPE_FORMATS.get(param_type)
+    if autopilot != "px4" or fmt is None:
+        return float(value)
+    raw = struct.pack(fmt, int(value)).ljust(4, b"\0")
+    return float(struct.unpack("<f", raw)[0])
+
+
+def param_value_from_field(autopilot: str, param_type: int, field: bytes) -> float:
+    """The inverse of :func:`param_wire_value`, from PARAM_SET's four value bytes."""
+    fmt = _INT_TYPE_FORMATS.get(param_type)
+    if autopilot != "px4" or fmt is None:
+        return float(struct.unpack("<f", field)[0])
+    return float(struct.unpack(fmt, field[: struct.calcsize(fmt)])[0])
 
 
 def _finite(*values: float) -> bool:
@@ -336,6 +421,7 @@ class VehicleCounts:
         vision_position_estimates: VISION_POSITION_ESTIMATE received.
         odometry: ODOMETRY received.
         gps_global_origins: SET_GPS_GLOBAL_ORIGIN received.
+        signing_setups: SETUP_SIGNING taken (not counting those refused while armed).
     """
 
     messages_received: int = 0
@@ -354,6 +440,7 @@ class VehicleCounts:
     vision_position_estimates: int = 0
     odometry: int = 0
     gps_global_origins: int = 0
+    signing_setups: int = 0
 
 
 _COUNT_NAMES = tuple(VehicleCounts.__dataclass_fields__)
@@ -527,10 +614,16 @@ class SimVehicle:
         self._hold_d: float | None = None
         self._battery_fraction = 1.0
         self._pose_stream = True
-        self._params: dict[str, float] = dict(_PARAM_DEFAULTS)
-        self._params["SYSID_THISMAV"] = float(config.sysid)
-        self._params["WPNAV_SPEED"] = config.max_speed_mps * 100.0
-        self._params["WPNAV_ACCEL"] = config.max_accel_mps2 * 100.0
+        # The parameter table and its PARAM_VALUE encoding follow the personality.
+        self._param_autopilot = "ardupilot"
+        self._param_table = PARAMETER_TABLES[self._param_autopilot]
+        self._param_index = {name: i for i, (name, _, _) in enumerate(self._param_table)}
+        self._params: dict[str, float] = {name: value for name, value, _ in self._param_table}
+        for name in _SYSID_PARAMETERS & set(self._params):
+            self._params[name] = float(config.sysid)
+        if self._param_autopilot == "ardupilot":
+            self._params["WPNAV_SPEED"] = config.max_speed_mps * 100.0
+            self._params["WPNAV_ACCEL"] = config.max_accel_mps2 * 100.0
         self._intervals_s: dict[int, float | None] = {}
         self._next_due_s: dict[int, float] = {}
         for msg_id in DEFAULT_STREAM_RATES_HZ:
@@ -725,7 +818,7 @@ class SimVehicle:
         """
         dt = _positive(dt_s, "dt_s")
         self._time_s += dt
-        if self._config.signing_key is not None:
+        if self._mav.signing.sign_outgoing:
             # Keep outgoing signing timestamps moving with (vehicle) time.
             self._mav.signing.timestamp = max(
                 self._mav.signing.timestamp, self._signing_t0 + int(self._time_s * 100_000)
@@ -1221,31 +1314,55 @@ class SimVehicle:
     def _on_param_request_list(self, msg: Any) -> None:
         if not self._targets_me(msg.target_system, msg.target_component):
             return
-        for index in range(len(_PARAM_DEFAULTS)):
+        for index in range(len(self._param_table)):
             self._send_param(index)
 
     def _on_param_request_read(self, msg: Any) -> None:
         if not self._targets_me(msg.target_system, msg.target_component):
             return
-        names = [name for name, _ in _PARAM_DEFAULTS]
         index = int(msg.param_index)
         if index < 0:
-            name = _text(msg.param_id)
-            index = names.index(name) if name in names else -1
-        if 0 <= index < len(names):
+            index = self._param_index.get(_text(msg.param_id), -1)
+        if 0 <= index < len(self._param_table):
             self._send_param(index)
 
     def _on_param_set(self, msg: Any) -> None:
         if not self._targets_me(msg.target_system, msg.target_component):
             return
-        names = [name for name, _ in _PARAM_DEFAULTS]
         name = _text(msg.param_id)
-        if name not in names:
-            return  # like ArduPilot: an unknown parameter gets no answer
-        value = float(msg.param_value)
-        if name != "SYSID_THISMAV" and math.isfinite(value) and value >= 0.0:
+        index = self._param_index.get(name)
+        if index is None:
+            return  # like both stacks: an unknown parameter gets no answer
+        field = struct.pack("<f", float(msg.param_value))
+        value = param_value_from_field(self._param_autopilot, self._param_table[index][2], field)
+        if name not in _SYSID_PARAMETERS and math.isfinite(value) and value >= 0.0:
             self._params[name] = value
-        self._send_param(names.index(name))
+        self._send_param(index)
+
+    def _on_setup_signing(self, msg: Any) -> None:
+        # What ArduPilot does (GCS_Signing.cpp): refused while armed; an all-zero key and
+        # timestamp turns signing off; otherwise the key is stored and used at once on
+        # every link, with a timestamp a minute past the initial one. There is no answer.
+        if not self._targets_me(msg.target_system, msg.target_component):
+            return
+        if self._armed:
+            self._statustext(mavlink2.MAV_SEVERITY_ERROR, "ERROR: Won't setup signing when armed")
+            return
+        self._counts["signing_setups"] += 1
+        key = bytes(msg.secret_key)
+        signing = self._mav.signing
+        if not any(key) and int(msg.initial_timestamp) == 0:
+            signing.secret_key = None
+            signing.sign_outgoing = False
+            return
+        signing.secret_key = key
+        signing.sign_outgoing = True
+        signing.link_id = 0
+        signing.stream_timestamps.clear()
+        signing.timestamp = int(msg.initial_timestamp) + SIGNING_TIMESTAMP_ADVANCE
+        # From then on its clock is the initial timestamp plus the time since (ArduPilot
+        # follows GPS time); the minute ahead is used up by the messages it signs.
+        self._signing_t0 = int(msg.initial_timestamp) - int(self._time_s * 100_000)
 
     def _on_timesync(self, msg: Any) -> None:
         if msg.tc1 == 0:
@@ -1264,6 +1381,7 @@ class SimVehicle:
         "PARAM_REQUEST_LIST": _on_param_request_list,
         "PARAM_REQUEST_READ": _on_param_request_read,
         "PARAM_SET": _on_param_set,
+        "SETUP_SIGNING": _on_setup_signing,
         "TIMESYNC": _on_timesync,
     }
 
@@ -1277,13 +1395,13 @@ class SimVehicle:
         self._send(self._mav.statustext_encode(severity, text.encode("ascii")[:50]))
 
     def _send_param(self, index: int) -> None:
-        name, _ = _PARAM_DEFAULTS[index]
+        name, _, param_type = self._param_table[index]
         self._send(
             self._mav.param_value_encode(
                 name.encode("ascii"),
-                self._params[name],
-                mavlink2.MAV_PARAM_TYPE_REAL32,
-                len(_PARAM_DEFAULTS),
+                param_wire_value(self._param_autopilot, param_type, self._params[name]),
+                param_type,
+                len(self._param_table),
                 index,
             )
         )
@@ -1821,10 +1939,13 @@ class SimFleet:
 
 
 __all__ = [
+    "ARDUCOPTER_PARAMETERS",
     "DEFAULT_STREAM_RATES_HZ",
     "FORCE_DISARM_MAGIC",
     "GUID_TIMEOUT_S",
     "MODE_REVERT_DELAY_S",
+    "PARAMETER_TABLES",
+    "PX4_PARAMETERS",
     "TYPE_MASK_ACCEL",
     "TYPE_MASK_POSITION",
     "TYPE_MASK_VELOCITY",
@@ -1839,5 +1960,7 @@ __all__ = [
     "VehicleConfig",
     "VehicleCounts",
     "VehicleState",
+    "param_value_from_field",
+    "param_wire_value",
     "signing_timestamp_now",
 ]
