@@ -201,6 +201,25 @@ class CommandTimeout(BridgeError):
     """The vehicle did not acknowledge a command after every retry."""
 
 
+@dataclass(frozen=True, slots=True)
+class SigningSetup:
+    """What installing a MAVLink 2 signing key on a vehicle showed.
+
+    Attributes:
+        confirmed_after_s: From the first SETUP_SIGNING to the first message from the
+            vehicle signed with the key (s): the key is installed.
+        setup_messages: SETUP_SIGNING messages sent (it has no answer; it is resent
+            until the vehicle signs).
+        unsigned_accepted: An unsigned command sent after the installation was answered:
+            this link still obeys unsigned traffic (ArduPilot's first MAVLink channel,
+            SERIAL0 / USB, always does). None: not tried.
+    """
+
+    confirmed_after_s: float
+    setup_messages: int
+    unsigned_accepted: bool | None
+
+
 class VehicleBridge(Protocol):
     """One vehicle as the station sees it.
 
@@ -271,6 +290,7 @@ __all__ = [
     "Pose",
     "Setpoint",
     "SetpointKind",
+    "SigningSetup",
     "Telemetry",
     "VehicleBridge",
 ]

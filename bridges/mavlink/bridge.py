@@ -31,10 +31,10 @@ import dataclasses
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeoutError
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, TypeVar
 
 from bridges.base import (
     BridgeError,
@@ -44,15 +44,18 @@ from bridges.base import (
     LinkLost,
     Pose,
     Setpoint,
+    SigningSetup,
     Telemetry,
     VehicleBridge,
 )
-from bridges.mavlink import codec
+from bridges.mavlink import codec, params
 from bridges.mavlink.link import (
     CommandRequest,
+    InstallSigning,
     LinkSnapshot,
     MavlinkLink,
     MavlinkStats,
+    ReadParameters,
     SendOrigin,
     SendVision,
     StopStream,
@@ -66,6 +69,7 @@ MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 FORCE_DISARM_MAGIC = 21196.0
 
 MSG_SYS_STATUS = 1
@@ -76,12 +80,15 @@ MSG_EKF_STATUS_REPORT = 193
 MSG_ESTIMATOR_STATUS = 230
 MSG_EXTENDED_SYS_STATE = 245
 STATUS_RATE_HZ = 2.0
+UNSIGNED_PROBE_S = 1.5
+"""How long an unsigned probe command waits for an answer after a key is installed."""
 
 PX4_OFFBOARD_PRESTREAM_S = 1.0
 CLOSE_JOIN_TIMEOUT_S = 2.0
 # A caller waits this much longer than the command's own deadline for the I/O thread
 # to report it, so that the thread (which enforces the deadline) always answers first.
 _ANSWER_MARGIN_S = 1.0
+_T = TypeVar("_T")
 
 
 class MavlinkBridge:
@@ -112,6 +119,10 @@ class MavlinkBridge:
             signing.
         clock: Station monotonic clock (s); every time in telemetry is on it.
         mode_settle_s: How long a new mode must be shown after its ACK (s).
+        install_signing: ``connect`` installs ``signing_key`` on the vehicle
+            (:meth:`setup_signing`) before anything else: the key goes over this link
+            in clear, so only over a link you trust (USB, a cable, a simulator on this
+            host). Until it is confirmed the link hears unsigned traffic too.
 
     Attributes:
         vehicle_id: The mission's name of the vehicle. The other arguments are kept
@@ -139,6 +150,7 @@ class MavlinkBridge:
         signing_key: bytes | None = None,
         clock: Callable[[], float] = time.monotonic,
         mode_settle_s: float = 1.0,
+        install_signing: bool = False,
     ) -> None:
         if not 1 <= target_system <= 255:
             raise ValueError(f"target_system must be in 1..255, got {target_system}")
@@ -165,6 +177,8 @@ class MavlinkBridge:
             raise ValueError(f"command_retries must be >= 0, got {command_retries}")
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError(f"signing_key must be 32 bytes, got {len(signing_key)}")
+        if install_signing and signing_key is None:
+            raise ValueError("install_signing needs a signing_key")
         self.vehicle_id = vehicle_id
         self.address = address
         self.target_system = target_system
@@ -178,7 +192,9 @@ class MavlinkBridge:
         self.command_timeout_s = float(command_timeout_s)
         self.command_retries = int(command_retries)
         self.mode_settle_s = float(mode_settle_s)
+        self.install_signing = bool(install_signing)
         self._signing_key = None if signing_key is None else bytes(signing_key)
+        self._signing_setup: SigningSetup | None = None
         self._clock = clock
         self._lock = threading.Lock()  # guards _link and _closed (not the link's state)
         self._link: MavlinkLink | None = None
@@ -227,20 +243,27 @@ class MavlinkBridge:
                     command_retries=self.command_retries,
                     signing_key=self._signing_key,
                     clock=self._clock,
+                    accept_unsigned=self.install_signing,
                 )
                 link.start()
                 self._link = link
         if not link.wait_for(self._heartbeat_heard, deadline):
+            stats = link.snapshot.stats
             if fresh:
-                with self._lock:
-                    if self._link is link:
-                        self._link = None
-                link.stop(CLOSE_JOIN_TIMEOUT_S)
+                self._drop_link(link)
             raise LinkLost(
                 self.vehicle_id,
                 f"no HEARTBEAT from system {self.target_system} on {self.address} "
-                f"within {timeout_s:g} s",
+                f"within {timeout_s:g} s{_signature_hint(stats)}",
             )
+        if fresh and self.install_signing:
+            assert self._signing_key is not None
+            budget_s = self.command_timeout_s * (self.command_retries + 1)
+            try:
+                self.setup_signing(self._signing_key, max(deadline - self._clock(), budget_s))
+            except BridgeError:
+                self._drop_link(link)
+                raise
         if not self._streams_requested:
             self._request_streams(deadline)
             self._streams_requested = True
@@ -264,6 +287,13 @@ class MavlinkBridge:
                 continue  # not every autopilot has every message: it stays unknown
             except CommandTimeout:
                 return  # it answered the pose request but not this: do not wait per message
+
+    def _drop_link(self, link: MavlinkLink) -> None:
+        """Close a link that ``connect`` opened and could not complete."""
+        with self._lock:
+            if self._link is link:
+                self._link = None
+        link.stop(CLOSE_JOIN_TIMEOUT_S)
 
     def close(self) -> None:
         """Stop the I/O thread (joined within 2 s) and close the link. Idempotent."""
@@ -479,6 +509,106 @@ class MavlinkBridge:
             )
         )
 
+    # ---- parameters and signing -----------------------------------------------------
+
+    def read_parameters(self, names: Sequence[str], timeout_s: float) -> dict[str, float]:
+        """Read autopilot parameters by name (PARAM_REQUEST_READ / PARAM_VALUE).
+
+        Each name is requested with ``param_index = -1`` and resent every
+        ``command_timeout_s`` (at most ``command_retries`` times) until its PARAM_VALUE
+        arrives; a few are outstanding at a time. Values are decoded as the autopilot
+        encodes them (ArduPilot: float cast; PX4: integers bytewise), so an integer
+        parameter comes back as an integral float.
+
+        Args:
+            names: Parameter names, 1-16 of ``A-Z a-z 0-9 _`` (duplicates are read once).
+            timeout_s: Longest time to wait for all of them (s).
+
+        Returns:
+            Name -> value of every parameter read. A parameter the autopilot does not
+            have is simply missing (neither stack answers an unknown name).
+
+        Raises:
+            ValueError: A malformed name, or a non-positive timeout.
+            BridgeError: Not connected, or the link failed meanwhile.
+        """
+        wanted = tuple(dict.fromkeys(names))
+        for name in wanted:
+            params.param_id_to_wire(name)  # raises ValueError
+        if not (math.isfinite(timeout_s) and timeout_s > 0.0):
+            raise ValueError(f"timeout_s must be positive and finite, got {timeout_s}")
+        if not wanted:
+            return {}
+        deadline = self._clock() + timeout_s
+        result: Future[dict[str, float]] = Future()
+        self._require_link().post(ReadParameters(wanted, deadline, result))
+        return self._await(result, deadline, "read parameters")
+
+    def setup_signing(self, key: bytes, timeout_s: float) -> SigningSetup:
+        """Install a MAVLink 2 signing key on the vehicle, then sign with it.
+
+        Sends SETUP_SIGNING (key and a wall-clock initial timestamp; resent every
+        ``command_timeout_s``). It has no answer: the key counts as installed when a
+        message from the vehicle arrives signed with it. From then on the bridge signs
+        everything and drops whatever is not signed with the key, and later connects
+        use it. Then one unsigned, harmless command (REQUEST_AUTOPILOT_CAPABILITIES, which
+        nothing else here sends) tells whether this link still obeys unsigned traffic
+        (it waits :data:`UNSIGNED_PROBE_S` more).
+
+        The key travels in clear: install it only over a link you trust. ArduPilot
+        refuses SETUP_SIGNING while armed, and over any link but its first MAVLink
+        channel (SERIAL0, USB) it takes a new key only signed with the old one.
+
+        Args:
+            key: The 32-byte key.
+            timeout_s: Longest wait for the vehicle to sign with it (s).
+
+        Returns:
+            What the installation showed.
+
+        Raises:
+            ValueError: A key that is not 32 bytes, or a non-positive timeout.
+            CommandRejected: The vehicle is armed.
+            CommandTimeout: No message signed with the key in time (the reason says
+                whether it kept sending unsigned or signed with another key).
+            BridgeError: Not connected.
+        """
+        if len(key) != 32:
+            raise ValueError(f"key must be 32 bytes, got {len(key)}")
+        if not (math.isfinite(timeout_s) and timeout_s > 0.0):
+            raise ValueError(f"timeout_s must be positive and finite, got {timeout_s}")
+        link = self._require_link()
+        deadline = self._clock() + timeout_s
+        installed: Future[tuple[float, int]] = Future()
+        link.post(InstallSigning(bytes(key), deadline, installed))
+        confirmed_after_s, sends = self._await(installed, deadline, "signing")
+        with self._lock:
+            self._signing_key = bytes(key)
+        setup = SigningSetup(confirmed_after_s, sends, self._obeys_unsigned())
+        self._signing_setup = setup
+        return setup
+
+    @property
+    def signing_setup(self) -> SigningSetup | None:
+        """What the last key installation on this bridge showed (None: none yet)."""
+        return self._signing_setup
+
+    def _obeys_unsigned(self) -> bool:
+        """Whether the vehicle answers an unsigned command on this link."""
+        try:
+            self._command(
+                "unsigned probe (REQUEST_AUTOPILOT_CAPABILITIES)",
+                MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+                (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                self._clock() + UNSIGNED_PROBE_S,
+                unsigned=True,
+            )
+        except CommandTimeout:
+            return False
+        except CommandRejected:
+            return True  # refused, but answered: it read the unsigned command
+        return True
+
     # ---- snapshots ---------------------------------------------------------------
 
     def telemetry(self) -> Telemetry:
@@ -552,18 +682,38 @@ class MavlinkBridge:
         params: tuple[float, float, float, float, float, float, float],
         deadline: float,
         verify: VerifyMode | VerifyArmed | None = None,
+        *,
+        unsigned: bool = False,
     ) -> None:
         link = self._require_link()
         result: Future[None] = Future()
-        link.post(CommandRequest(label, command, params, deadline, verify, result))
+        link.post(CommandRequest(label, command, params, deadline, verify, result, unsigned))
+        self._await(result, deadline, label)
+
+    def _await(self, result: Future[_T], deadline: float, label: str) -> _T:
+        """The I/O thread's answer (it enforces ``deadline``; this waits a margin more)."""
         wait_s = max(0.0, deadline - self._clock()) + _ANSWER_MARGIN_S
         try:
-            result.result(timeout=wait_s)
+            return result.result(timeout=wait_s)
         except FutureTimeoutError as e:
             raise CommandTimeout(self.vehicle_id, f"{label}: the I/O thread did not answer") from e
+
+
+def _signature_hint(stats: MavlinkStats) -> str:
+    """Why a signing link heard no heartbeat, from what it dropped (or "")."""
+    if stats.signature_errors == 0:
+        return ""
+    wrong = min(stats.wrongly_signed, stats.signature_errors)
+    unsigned = stats.signature_errors - wrong
+    if wrong:
+        return f"; {wrong} messages were signed with another key: the vehicle holds a different key"
+    return (
+        f"; {unsigned} unsigned messages were dropped: the vehicle does not sign (no key "
+        "installed? [signing] install = true installs it over a trusted link)"
+    )
 
 
 if TYPE_CHECKING:  # mypy checks that the class implements the protocol
     _conforms: VehicleBridge = MavlinkBridge("", "", target_system=1)
 
-__all__ = ["MavlinkBridge", "MavlinkStats"]
+__all__ = ["UNSIGNED_PROBE_S", "MavlinkBridge", "MavlinkStats"]

@@ -45,7 +45,7 @@ from bridges.base import (
     Setpoint,
     Telemetry,
 )
-from bridges.mavlink import codec
+from bridges.mavlink import codec, params
 from bridges.mavlink.modes import Autopilot, ModeRequest, decode_mode
 
 _log = logging.getLogger(__name__)
@@ -77,6 +77,8 @@ MAV_RESULT_NAMES = {
 MODE_ACK_GRACE_S = 0.3
 # MAVLink 2 signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
 _SIGNING_EPOCH_UNIX_S = 1420070400
+PARAM_READS_IN_FLIGHT = 8
+"""PARAM_REQUEST_READs outstanding at once (ArduPilot queues about 20 requests a link)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,6 +102,9 @@ class MavlinkStats:
         home_altitude_amsl_m: Altitude of the local origin (from GLOBAL_POSITION_INT
             ``alt - relative_alt``), or None if unknown.
         time_s: Station time of this snapshot.
+        signed_messages: Messages from the target whose signature verified with the key.
+        wrongly_signed: Signed messages whose signature did not verify with the key
+            (dropped, or let through while a key is being installed).
     """
 
     messages_received: int = 0
@@ -117,6 +122,8 @@ class MavlinkStats:
     streaming_since_s: float | None = None
     home_altitude_amsl_m: float | None = None
     time_s: float = 0.0
+    signed_messages: int = 0
+    wrongly_signed: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,6 +165,8 @@ class CommandRequest:
         deadline_s: Station time after which the command has failed.
         verify: A heartbeat condition that must follow the ACK, or None.
         result: Resolved with None, or failed with a :class:`BridgeError`.
+        unsigned: Send it without a signature even on a signing link (to find out
+            whether the vehicle obeys unsigned commands on this link).
     """
 
     label: str
@@ -166,6 +175,7 @@ class CommandRequest:
     deadline_s: float
     verify: VerifyMode | VerifyArmed | None
     result: Future[None]
+    unsigned: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,11 +201,109 @@ class SendOrigin:
 
 
 @dataclass(frozen=True, slots=True)
+class ReadParameters:
+    """Read parameters by name (PARAM_REQUEST_READ, param_index -1), answered through
+    ``result`` with the values read by ``deadline_s`` (all of them, or fewer).
+
+    Attributes:
+        names: Parameter names (validated, distinct).
+        deadline_s: Station time at which the reading ends with what it has.
+        result: Resolved with name -> value of every parameter read.
+    """
+
+    names: tuple[str, ...]
+    deadline_s: float
+    result: Future[dict[str, float]]
+
+
+@dataclass(frozen=True, slots=True)
+class InstallSigning:
+    """Install a signing key on the vehicle (SETUP_SIGNING) and sign with it.
+
+    SETUP_SIGNING has no answer: the key counts as installed once a message from the
+    target arrives signed with it after the first SETUP_SIGNING went out. Until then
+    unsigned and wrongly signed messages are let through; from then on only messages
+    signed with the key are.
+
+    Attributes:
+        key: The 32-byte key.
+        deadline_s: Station time after which the installation has failed.
+        result: Resolved with (seconds from the first SETUP_SIGNING to the confirming
+            message, SETUP_SIGNINGs sent), or failed with a :class:`BridgeError` that
+            says what was heard instead.
+    """
+
+    key: bytes
+    deadline_s: float
+    result: Future[tuple[float, int]]
+
+
+@dataclass(frozen=True, slots=True)
 class Shutdown:
     pass
 
 
-Request = CommandRequest | StreamSetpoint | StopStream | SendVision | SendOrigin | Shutdown
+Request = (
+    CommandRequest
+    | StreamSetpoint
+    | StopStream
+    | SendVision
+    | SendOrigin
+    | ReadParameters
+    | InstallSigning
+    | Shutdown
+)
+
+
+class _ParameterRead:
+    """I/O-thread-only state of one :class:`ReadParameters`."""
+
+    __slots__ = ("_sends", "request", "sent_at", "values")
+
+    def __init__(self, request: ReadParameters) -> None:
+        self.request = request
+        self.values: dict[str, float] = {}
+        self.sent_at: dict[str, float] = {}
+        self._sends: dict[str, int] = {}
+
+    def sends_of(self, name: str) -> int:
+        return self._sends.get(name, 0)
+
+    def count_send(self, name: str) -> None:
+        self._sends[name] = self._sends.get(name, 0) + 1
+
+
+class _SigningInstall:
+    """I/O-thread-only state of one :class:`InstallSigning`."""
+
+    __slots__ = (
+        "first_sent_at",
+        "previous",
+        "request",
+        "sends",
+        "sent_at",
+        "unsigned_at_start",
+        "wrong_at_start",
+    )
+
+    def __init__(
+        self,
+        request: InstallSigning,
+        previous: tuple[bytes | None, bool, Callable[..., bool] | None],
+        unsigned: int,
+        wrong: int,
+    ) -> None:
+        self.request = request
+        self.previous = previous  # (key, sign outgoing, unsigned callback) to restore
+        self.sends = 0
+        self.sent_at = -math.inf
+        self.first_sent_at: float | None = None
+        self.unsigned_at_start = unsigned
+        self.wrong_at_start = wrong
+
+
+def _accept_any(mav: Any, msg_id: int) -> bool:
+    return True
 
 
 class _ActiveCommand:
@@ -241,6 +349,9 @@ class MavlinkLink:
         setpoint_rate_hz: Re-send rate of the streamed setpoint.
         signing_key: 32-byte MAVLink 2 signing key, or None.
         clock: Station monotonic clock (s).
+        accept_unsigned: With a key: still let unsigned and wrongly signed messages
+            through until an :class:`InstallSigning` confirms the key (a link that is
+            about to install it); outgoing messages are signed either way.
 
     Raises:
         BridgeError: If the connection cannot be opened.
@@ -261,6 +372,7 @@ class MavlinkLink:
         command_retries: int,
         signing_key: bytes | None,
         clock: Callable[[], float],
+        accept_unsigned: bool = False,
     ) -> None:
         self.vehicle_id = vehicle_id
         self._target_system = target_system
@@ -290,7 +402,8 @@ class MavlinkLink:
             signing.sign_outgoing = True
             signing.link_id = 0
             signing.timestamp = _signing_timestamp_now()
-            signing.allow_unsigned_callback = None  # unsigned incoming is rejected
+            # Unsigned incoming is rejected, unless the key is still to be installed.
+            signing.allow_unsigned_callback = _accept_any if accept_unsigned else None
         self._send_lock = threading.Lock()
         self._inbox: queue.SimpleQueue[Request] = queue.SimpleQueue()
         self._wake_r, self._wake_w = socket.socketpair()
@@ -321,8 +434,11 @@ class MavlinkLink:
         self._max_setpoint_gap_s = 0.0
         self._next_heartbeat_s = -math.inf
         self._pending: deque[CommandRequest] = deque()
-        self._answers: list[tuple[Future[None], BridgeError | None]] = []
+        # (future, value, error): answered after the next publish
+        self._answers: list[tuple[Future[Any], Any, BridgeError | None]] = []
         self._active: _ActiveCommand | None = None
+        self._param_reads: list[_ParameterRead] = []
+        self._install: _SigningInstall | None = None
         self._counts = dict.fromkeys(
             (
                 "messages_received",
@@ -336,6 +452,7 @@ class MavlinkLink:
                 "heartbeats_sent",
                 "commands_sent",
                 "commands_retried",
+                "signed_messages",
             ),
             0,
         )
@@ -424,6 +541,8 @@ class MavlinkLink:
             self._service_heartbeat(now)
             self._service_setpoint(now)
             self._service_command(now)
+            self._service_parameters(now)
+            self._service_install(now)
             self._publish(now, alive=True)
             self._sleep(self._next_wakeup(now) - self._clock())
 
@@ -433,12 +552,18 @@ class MavlinkLink:
             self._finish(self._active, error)
         while self._pending:
             self._pending.popleft().result.set_exception(error)
+        for read in self._param_reads:
+            self._answers.append((read.request.result, None, error))
+        self._param_reads = []
+        if self._install is not None:
+            self._answers.append((self._install.request.result, None, error))
+            self._install = None
         while True:
             try:
                 request = self._inbox.get_nowait()
             except queue.Empty:
                 return
-            if isinstance(request, CommandRequest):
+            if isinstance(request, CommandRequest | ReadParameters | InstallSigning):
                 request.result.set_exception(error)
 
     def _drain_inbox(self, now: float) -> bool:
@@ -461,6 +586,11 @@ class MavlinkLink:
                 self._streaming_since_s = None
             elif isinstance(request, SendVision):
                 self._send_vision(request.pose)
+            elif isinstance(request, ReadParameters):
+                if request.result.set_running_or_notify_cancel():
+                    self._param_reads.append(_ParameterRead(request))
+            elif isinstance(request, InstallSigning):
+                self._start_install(request)
             elif isinstance(request, SendOrigin):
                 self._send(
                     self._mav.set_gps_global_origin_encode(
@@ -559,6 +689,10 @@ class MavlinkLink:
             return
         self._counts["messages_received"] += 1
         self._last_heartbeat_s = now  # any message from the autopilot is a sign of life
+        if msg.get_signed():
+            self._counts["signed_messages"] += 1
+            if self._install is not None and self._install.first_sent_at is not None:
+                self._finish_install(now, None)
         handler = self._HANDLERS.get(mtype)
         if handler is not None:
             handler(self, msg, now)
@@ -623,6 +757,20 @@ class MavlinkLink:
     def _on_global_position_int(self, msg: Any, now: float) -> None:
         self._home_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
 
+    def _on_param_value(self, msg: Any, now: float) -> None:
+        if not self._param_reads:
+            return
+        name = params.param_id_from_wire(msg.param_id)
+        value = params.param_value_from_wire(
+            self._autopilot, int(msg.param_type), params.value_field(msg.get_msgbuf())
+        )
+        if value is None:  # a 64-bit type or a non-finite float: stays unread
+            self._counts["rejected_messages"] += 1
+            return
+        for read in self._param_reads:
+            if name in read.sent_at:
+                read.values[name] = value
+
     def _on_command_ack(self, msg: Any, now: float) -> None:
         active = self._active
         if active is None or msg.command != active.request.command:
@@ -656,6 +804,7 @@ class MavlinkLink:
         "ESTIMATOR_STATUS": _on_ekf_flags,
         "GLOBAL_POSITION_INT": _on_global_position_int,
         "COMMAND_ACK": _on_command_ack,
+        "PARAM_VALUE": _on_param_value,
     }
 
     # ---- commands --------------------------------------------------------------------
@@ -729,7 +878,7 @@ class MavlinkLink:
                 active, BridgeError(self.vehicle_id, f"{request.label}: cannot encode: {e}")
             )
             return
-        self._send(msg)
+        self._send(msg, unsigned=request.unsigned)
         self._counts["commands_sent"] += 1
         active.sends += 1
         active.sent_at = now
@@ -739,19 +888,156 @@ class MavlinkLink:
             self._active = None
         # Answered after the next publish, so that a caller who gets the answer already
         # sees the telemetry that caused it (armed after arm(), the reverted mode, ...).
-        self._answers.append((active.request.result, error))
+        self._answers.append((active.request.result, None, error))
+
+    # ---- parameters --------------------------------------------------------------
+
+    def _service_parameters(self, now: float) -> None:
+        """Send PARAM_REQUEST_READs, at most :data:`PARAM_READS_IN_FLIGHT` unanswered at
+        once, each resent every ``command_timeout_s`` up to ``command_retries`` times;
+        answer a read once every name is read or given up, or at its deadline."""
+        timeout = self._command_timeout_s
+        max_sends = self._command_retries + 1
+        for read in list(self._param_reads):
+            names = read.request.names
+            open_names = [n for n in names if n not in read.values]
+            waiting = [
+                n for n in open_names if n in read.sent_at and now - read.sent_at[n] < timeout
+            ]
+            exhausted = all(read.sends_of(n) >= max_sends for n in open_names)
+            if now >= read.request.deadline_s or not open_names or (exhausted and not waiting):
+                self._param_reads.remove(read)
+                self._answers.append((read.request.result, dict(read.values), None))
+                continue
+            due = [n for n in open_names if n not in waiting and read.sends_of(n) < max_sends]
+            due.sort(key=lambda n: read.sent_at.get(n, -math.inf))  # never sent first
+            for name in due[: max(0, PARAM_READS_IN_FLIGHT - len(waiting))]:
+                self._send(
+                    self._mav.param_request_read_encode(
+                        self._target_system,
+                        self._target_component,
+                        params.param_id_to_wire(name),
+                        -1,
+                    )
+                )
+                read.sent_at[name] = now
+                read.count_send(name)
+
+    # ---- signing -----------------------------------------------------------------
+
+    def _start_install(self, request: InstallSigning) -> None:
+        if not request.result.set_running_or_notify_cancel():
+            return
+        if self._install is not None:
+            self._answers.append(
+                (request.result, None, BridgeError(self.vehicle_id, "a key is being installed"))
+            )
+            return
+        signing = self._mav.signing
+        self._install = _SigningInstall(
+            request,
+            (signing.secret_key, signing.sign_outgoing, signing.allow_unsigned_callback),
+            int(signing.unsigned_count),
+            int(signing.badsig_count),
+        )
+        if signing.secret_key != request.key:
+            signing.stream_timestamps.clear()  # streams of another key mean nothing now
+        signing.secret_key = bytes(request.key)
+        signing.sign_outgoing = True
+        signing.link_id = 0
+        signing.timestamp = max(int(signing.timestamp or 0), _signing_timestamp_now())
+        # Until the vehicle signs with the key, hear what it sends unsigned (it has no
+        # key yet) or signed with another key (so that the failure can say so).
+        signing.allow_unsigned_callback = _accept_any
+
+    def _service_install(self, now: float) -> None:
+        install = self._install
+        if install is None:
+            return
+        if now >= install.request.deadline_s:
+            error = CommandTimeout(self.vehicle_id, self._install_failure(install))
+            self._finish_install(now, error)
+            return
+        if now - install.sent_at < self._command_timeout_s:
+            return
+        if install.sends > 0 and self._armed:
+            self._finish_install(
+                now,
+                CommandRejected(
+                    self.vehicle_id,
+                    "signing: the vehicle is armed, and ArduPilot refuses SETUP_SIGNING while "
+                    'armed ("Won\'t setup signing when armed"): install the key on the ground',
+                ),
+            )
+            return
+        signing = self._mav.signing
+        # The vehicle takes this as its own timestamp (ArduPilot: plus a minute) and
+        # refuses new signed streams older than a minute behind it: never in the future.
+        initial = max(int(signing.timestamp), _signing_timestamp_now())
+        self._send(
+            self._mav.setup_signing_encode(
+                self._target_system, self._target_component, list(install.request.key), initial
+            )
+        )
+        install.sends += 1
+        install.sent_at = now
+        if install.first_sent_at is None:
+            install.first_sent_at = now
+
+    def _install_failure(self, install: _SigningInstall) -> str:
+        signing = self._mav.signing
+        wrong = int(signing.badsig_count) - install.wrong_at_start
+        unsigned = int(signing.unsigned_count) - install.unsigned_at_start - wrong
+        heard = (
+            f"signing: no message signed with the key within "
+            f"{install.request.deadline_s - (install.first_sent_at or 0.0):.1f} s of the first "
+            f"SETUP_SIGNING ({install.sends} sent)"
+        )
+        if wrong > 0:
+            return (
+                f"{heard}; {wrong} messages were signed with another key: the vehicle holds "
+                "another key, and takes a new one only signed with that key or over its first "
+                "MAVLink channel (ArduPilot: SERIAL0, the USB port)"
+            )
+        if unsigned > 0:
+            return (
+                f"{heard}; it still sends unsigned ({unsigned} messages): it ignored "
+                "SETUP_SIGNING (PX4 up to v1.16 has no MAVLink signing; on ArduPilot, "
+                "MAVn_OPTIONS bit 0 turns signing off for a link)"
+            )
+        return f"{heard}; nothing was heard from it meanwhile"
+
+    def _finish_install(self, now: float, error: BridgeError | None) -> None:
+        install = self._install
+        assert install is not None
+        self._install = None
+        signing = self._mav.signing
+        if error is None:
+            signing.allow_unsigned_callback = None  # from now on only signed with the key
+            first = now if install.first_sent_at is None else install.first_sent_at
+            self._answers.append((install.request.result, (now - first, install.sends), None))
+            return
+        signing.secret_key, signing.sign_outgoing, signing.allow_unsigned_callback = (
+            install.previous
+        )
+        self._answers.append((install.request.result, None, error))
 
     # ---- periodic sends ----------------------------------------------------------
 
-    def _send(self, msg: Any) -> None:
+    def _send(self, msg: Any, *, unsigned: bool = False) -> None:
         signing = self._mav.signing
-        if signing.sign_outgoing:
+        sign = signing.sign_outgoing
+        if sign:
             # pymavlink only adds 1 per packet: keep the timestamp on the wall clock, or a
             # vehicle that reboots would see a stream over a minute old and reject it.
             signing.timestamp = max(signing.timestamp, _signing_timestamp_now())
         try:
             with self._send_lock:  # pymavlink's send() has no lock of its own
-                self._mav.send(msg)
+                signing.sign_outgoing = sign and not unsigned
+                try:
+                    self._mav.send(msg)
+                finally:
+                    signing.sign_outgoing = sign
         except OSError as e:
             self._counts["io_errors"] += 1
             _log.debug("%s: send: %s", self.vehicle_id, e)
@@ -851,6 +1137,7 @@ class MavlinkLink:
         )
         stats = MavlinkStats(
             **self._counts,
+            wrongly_signed=int(self._mav.signing.badsig_count),
             ekf_flags=self._ekf_flags,
             streaming_since_s=self._streaming_since_s,
             home_altitude_amsl_m=self._home_amsl_m,
@@ -864,20 +1151,23 @@ class MavlinkLink:
             self.snapshot = snapshot  # one reference swap; readers never lock
             self._published_cond.notify_all()
         answers, self._answers = self._answers, []
-        for future, error in answers:
+        for future, value, error in answers:
             if future.done():
                 continue
             if error is None:
-                future.set_result(None)
+                future.set_result(value)
             else:
                 future.set_exception(error)
 
 
 __all__ = [
+    "PARAM_READS_IN_FLIGHT",
     "CommandRequest",
+    "InstallSigning",
     "LinkSnapshot",
     "MavlinkLink",
     "MavlinkStats",
+    "ReadParameters",
     "SendOrigin",
     "SendVision",
     "StopStream",
