@@ -21,7 +21,13 @@ a fence that does not contain the start positions is a
     [geofence]       min_m + max_m (a box) or polygon_m = [[x, y], ...];
                      altitude_min_m, altitude_max_m
     [interlocks]     InterlockConfig fields; [interlocks.actions] kind = "hold" | ...
-    [signing]        key_hex (64 hex digits) or key_file (a file of 32 bytes or hex)
+    [signing]        key_hex (64 hex digits) or key_file (a file of 32 bytes or hex);
+                     install (bool, default false: the station sends the key to each
+                     vehicle with SETUP_SIGNING on connect, over a link you trust)
+    [parameters]     timeout_s (pre-arm's wait for each vehicle's parameters);
+                     [parameters.ardupilot] / [parameters.px4]: NAME = value,
+                     NAME = { one_of = [...] } or NAME = { min = ..., max = ... }
+                     (either bound alone): pre-arm refuses a vehicle that differs
     [world]          origin_lla = [lat_deg, lon_deg, alt_amsl_m] or anchor = "v1";
                      share_origin (bool, default true), start_tolerance_m (default 1)
     [[vehicles]]     id, address (pymavlink connection string), sysid, start_m,
@@ -74,6 +80,7 @@ from groundstation.geodesy import GeodesyError, GeodeticPoint
 from groundstation.safety.choke import VehicleLimits
 from groundstation.safety.fence import Geofence
 from groundstation.safety.monitors import KINDS, Action, InterlockConfig
+from groundstation.safety.preflight import PARAMETER_NAME, ParameterRequirements, ParameterRule
 from sim.scenario import parse_admm_params, parse_flock_params
 
 ACTIONS = ("connect", "prearm", "arm", "takeoff", "flock", "land")
@@ -92,6 +99,7 @@ _TOP = (
     "geofence",
     "interlocks",
     "signing",
+    "parameters",
     "mocap",
     "world",
     "vehicles",
@@ -111,7 +119,9 @@ _MOCAP_KEYS = (
 _STEP_KEYS = ("action", "altitude_m", "duration_s")
 _REFERENCE_KEYS = ("position_m", "velocity_mps", "waypoints_m")
 _FENCE_KEYS = ("min_m", "max_m", "polygon_m", "altitude_min_m", "altitude_max_m")
-_SIGNING_KEYS = ("key_hex", "key_file")
+_SIGNING_KEYS = ("key_hex", "key_file", "install")
+_PARAMETERS_KEYS = ("timeout_s", *AUTOPILOTS)
+_RULE_KEYS = ("min", "max", "one_of")
 _WORLD_KEYS = ("origin_lla", "anchor", "share_origin", "start_tolerance_m")
 DEFAULT_START_TOLERANCE_M = 1.0
 """Pre-arm's default horizontal tolerance between a vehicle's world position and its
@@ -312,6 +322,9 @@ class Mission:
         signing_key: 32-byte MAVLink 2 signing key, or None.
         source: The file it came from.
         world: The [world] table: the world origin or the anchor vehicle.
+        signing_install: The station installs ``signing_key`` on every MAVLink vehicle
+            when it connects (SETUP_SIGNING), instead of expecting it there.
+        parameters: The autopilot parameters pre-arm requires, per autopilot.
     """
 
     settings: MissionSettings
@@ -329,6 +342,8 @@ class Mission:
     mocap: MocapSettings | None = None
     tracked_obstacles: tuple[TrackedObstacle, ...] = ()
     world: WorldSettings = field(default_factory=WorldSettings)
+    signing_install: bool = False
+    parameters: ParameterRequirements = field(default_factory=ParameterRequirements)
 
     @property
     def takeoff_altitude_m(self) -> float:
@@ -412,7 +427,10 @@ def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
     sequence = _sequence(p, root.get("sequence"))
     if fence is not None:
         _check_fence(p, fence, vehicles, sequence)
-    signing = _signing(p, root["signing"], source) if "signing" in root else None
+    signing, signing_install = (
+        _signing(p, root["signing"], source) if "signing" in root else (None, False)
+    )
+    parameters = _parameters(p, root.get("parameters", {}))
     mocap = _mocap(p, root["mocap"]) if "mocap" in root else None
     if settings.pose_source == "mocap" and mocap is None:
         raise p.fail("mocap", 'missing: mission.pose_source = "mocap" needs a [mocap] table')
@@ -438,6 +456,8 @@ def mission_from_mapping(data: Mapping[str, Any], source: str) -> Mission:
         mocap=mocap,
         tracked_obstacles=tracked,
         world=world,
+        signing_install=signing_install,
+        parameters=parameters,
     )
 
 
@@ -776,9 +796,14 @@ def _inside_xy(fence: Geofence, xy: FloatArray) -> bool:
     return fence.contains(np.array([xy[0], xy[1], mid]))
 
 
-def _signing(p: TomlParser, raw: object, source: str) -> bytes:
+def _signing(p: TomlParser, raw: object, source: str) -> tuple[bytes, bool]:
     table = p.table(raw, "signing")
     p.no_unknown(table, _SIGNING_KEYS, "signing")
+    install = p.boolean(table.get("install", False), "signing.install")
+    return _signing_key(p, table, source), install
+
+
+def _signing_key(p: TomlParser, table: dict[str, Any], source: str) -> bytes:
     if ("key_hex" in table) == ("key_file" in table):
         raise p.fail("signing", "give exactly one of key_hex or key_file")
     if "key_hex" in table:
@@ -794,6 +819,47 @@ def _signing(p: TomlParser, raw: object, source: str) -> bytes:
     if len(data) == 32:
         return data
     return _key_from_hex(p, data.decode("ascii", "replace").strip(), "signing.key_file")
+
+
+def _parameters(p: TomlParser, raw: object) -> ParameterRequirements:
+    table = p.table(raw, "parameters")
+    p.no_unknown(table, _PARAMETERS_KEYS, "parameters")
+    rules: dict[str, tuple[ParameterRule, ...]] = {}
+    for autopilot in AUTOPILOTS:
+        prefix = f"parameters.{autopilot}"
+        entries = p.table(table.get(autopilot, {}), prefix)
+        rules[autopilot] = tuple(
+            _parameter_rule(p, name, value, f"{prefix}.{name}") for name, value in entries.items()
+        )
+    timeout = ParameterRequirements().read_timeout_s
+    if "timeout_s" in table:
+        timeout = p.number(table["timeout_s"], "parameters.timeout_s")
+        if timeout <= 0.0:
+            raise p.fail("parameters.timeout_s", f"must be > 0, got {timeout:g}")
+    return ParameterRequirements(rules["ardupilot"], rules["px4"], timeout)
+
+
+def _parameter_rule(p: TomlParser, name: str, raw: object, key: str) -> ParameterRule:
+    if not PARAMETER_NAME.match(name):
+        raise p.fail(key, "a parameter name is 1-16 of A-Z 0-9 _ (as the autopilot spells it)")
+    if not isinstance(raw, dict):
+        return ParameterRule(name, equals=p.number(raw, key))
+    rule = p.table(raw, key)
+    p.no_unknown(rule, _RULE_KEYS, key)
+    if not rule:
+        raise p.fail(key, "give min, max (or both) or one_of")
+    if "one_of" in rule:
+        if len(rule) > 1:
+            raise p.fail(key, "one_of goes alone, without min or max")
+        values = rule["one_of"]
+        if not isinstance(values, list) or not values:
+            raise p.fail(f"{key}.one_of", f"must be a non-empty array of numbers, got {values!r}")
+        return ParameterRule(name, one_of=tuple(p.number(v, f"{key}.one_of") for v in values))
+    low = p.number(rule["min"], f"{key}.min") if "min" in rule else None
+    high = p.number(rule["max"], f"{key}.max") if "max" in rule else None
+    if low is not None and high is not None and low > high:
+        raise p.fail(key, f"min {low:g} exceeds max {high:g}")
+    return ParameterRule(name, minimum=low, maximum=high)
 
 
 def _key_from_hex(p: TomlParser, text: str, key: str) -> bytes:

@@ -39,6 +39,7 @@ def make_bridges(
                 pose_rate_hz=30.0,  # 3 poses a control period; 50 Hz measured slower (GIL)
                 link_timeout_s=link_timeout,
                 signing_key=mission.signing_key,
+                install_signing=mission.signing_install,
                 clock=clock,
             )
         elif spec.bridge == "crazyflie":

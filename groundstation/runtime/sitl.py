@@ -270,7 +270,9 @@ class SitlProcess(SimProcess):
             positions,
             *extra_args,
         ]
-        if mission.signing_key is not None and "--signing-key" not in extra_args:
+        # A mission that installs its key meets vehicles without one, as out of the box.
+        install = mission.signing_install
+        if mission.signing_key is not None and not install and "--signing-key" not in extra_args:
             argv += ["--signing-key", mission.signing_key.hex()]
         super().__init__(argv, start_timeout_s=start_timeout_s)
 

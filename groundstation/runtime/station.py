@@ -76,6 +76,7 @@ from groundstation.safety.monitors import (
     VehicleView,
     pose_finite,
 )
+from groundstation.safety.preflight import PreflightSource, read_report, report_lines
 from groundstation.safety.stop import StopProfile
 
 TOPIC_VEHICLES = "/station/vehicles"
@@ -84,6 +85,7 @@ CLAMP_REPORT_EXCESS = 0.01
 TOPIC_INTERLOCKS = "/station/interlocks"
 TOPIC_CYCLE = "/station/cycle"
 TOPIC_MISSION = "/station/mission"
+TOPIC_PREFLIGHT = "/station/preflight"
 
 
 class PoseSource(Protocol):
@@ -622,11 +624,40 @@ class Station:
         if failures:
             raise MissionAborted("not ready: " + ", ".join(f"{v.vid} ({e})" for v, e in failures))
         self._wait_for_poses(timeout)
+        parameter_problems = self._check_parameters()
         now = self._clock()
         problems = self.supervisor.prearm(now, self._views(now))
+        problems = parameter_problems + problems
         if problems:
             raise MissionAborted("pre-arm checks failed: " + "; ".join(problems))
         self._progress("pre-arm checks passed")
+
+    def _check_parameters(self) -> list[str]:
+        """Read the autopilot parameters of every MAVLink vehicle (all at once, each on
+        its command thread), report them and their contradictions with the flock, log
+        them, and return what breaks the mission's ``[parameters]`` (safety/preflight.py)."""
+        mission = self.mission
+        futures = [
+            v.commands.submit(
+                read_report,
+                v.vid,
+                spec.autopilot,
+                v.bridge,
+                mission.parameters,
+                mission.flock,
+                has_fence=mission.fence is not None,
+            )
+            for v, spec in zip(self._vehicles, mission.vehicles, strict=True)
+            if isinstance(v.bridge, PreflightSource)
+        ]
+        reports = [future.result() for future in futures]
+        for line in report_lines(reports):
+            self._progress(line)
+        if self._log is not None:
+            t = max(self._clock() - self._t0, 0.0)
+            for report in reports:
+                self._log.event(TOPIC_PREFLIGHT, report.as_payload(), t)
+        return [problem.message for report in reports for problem in report.problems]
 
     def _wait_for_poses(self, timeout_s: float) -> None:
         """With a separate pose source (mocap), wait until it has a fresh pose of every
