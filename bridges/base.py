@@ -142,6 +142,13 @@ class Telemetry:
         setpoints_sent: Setpoints put on the wire so far.
         max_setpoint_gap_s: Longest gap between two setpoints sent while streaming.
         time_s: Station time of this snapshot.
+        not_ready: What the vehicle still lacks before it can fly, by name, in the
+            autopilot's own terms (``"EKF: no absolute horizontal position"``,
+            ``"GPS: no fix, 4 satellites"``, ``"no LOCAL_POSITION_NED yet"``,
+            ``"no EKF origin"``); () when nothing is missing.
+        taking_off: The autopilot reports its own takeoff in progress (PX4 AUTO.TAKEOFF,
+            EXTENDED_SYS_STATE landed_state TAKEOFF); its end is the autopilot's own
+            acceptance of the takeoff.
     """
 
     vehicle_id: str
@@ -158,6 +165,8 @@ class Telemetry:
     setpoints_sent: int
     max_setpoint_gap_s: float
     time_s: float
+    not_ready: tuple[str, ...] = ()
+    taking_off: bool = False
 
     @classmethod
     def unconnected(cls, vehicle_id: str, mode_name: str, time_s: float) -> Telemetry:
@@ -177,6 +186,7 @@ class Telemetry:
             setpoints_sent=0,
             max_setpoint_gap_s=0.0,
             time_s=time_s,
+            not_ready=("no link",),
         )
 
 

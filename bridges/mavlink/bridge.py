@@ -73,6 +73,7 @@ MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 FORCE_DISARM_MAGIC = 21196.0
 
 MSG_SYS_STATUS = 1
+MSG_GPS_RAW_INT = 24
 MSG_LOCAL_POSITION_NED = 32
 MSG_GLOBAL_POSITION_INT = 33
 MSG_BATTERY_STATUS = 147
@@ -273,7 +274,7 @@ class MavlinkBridge:
         self._request_interval(
             MSG_LOCAL_POSITION_NED, self.pose_rate_hz, max(deadline, self._clock() + budget_s)
         )
-        optional = [MSG_SYS_STATUS, MSG_BATTERY_STATUS, MSG_EXTENDED_SYS_STATE]
+        optional = [MSG_SYS_STATUS, MSG_BATTERY_STATUS, MSG_EXTENDED_SYS_STATE, MSG_GPS_RAW_INT]
         if self.autopilot == "ardupilot":
             optional.append(MSG_EKF_STATUS_REPORT)
         else:
@@ -313,23 +314,32 @@ class MavlinkBridge:
     # ---- readiness ------------------------------------------------------------------
 
     def wait_ready(self, timeout_s: float) -> None:
-        """Wait until the estimator has a position and a fresh pose has arrived.
+        """Wait until the vehicle lacks nothing (``Telemetry.not_ready`` is empty) and a
+        fresh pose has arrived.
 
-        Ready means EKF_STATUS_REPORT / ESTIMATOR_STATUS flags with attitude, horizontal
-        velocity and absolute horizontal position, not in constant-position mode (or,
-        before any such message, SYS_STATUS pre-arm checks passing); fresh means a
-        LOCAL_POSITION_NED younger than ``max(0.5, 3 / pose_rate_hz)`` s.
+        Nothing lacking means the estimator flags, read in the autopilot's own terms
+        (:func:`~bridges.mavlink.codec.estimator_problems`: ArduPilot's
+        EKF_STATUS_REPORT, PX4's ESTIMATOR_STATUS; before any such message, SYS_STATUS
+        pre-arm checks passing), show a position, and a pose has come; fresh means a
+        LOCAL_POSITION_NED younger than ``max(0.5, 3 / pose_rate_hz)`` s. The telemetry
+        says what is missing meanwhile (the station reports it while it waits).
 
         Raises:
             LinkLost: The link is down at the deadline.
-            BridgeError: Not ready by the deadline (the reason says what is missing).
+            BridgeError: Not ready by the deadline: the reason names everything still
+                missing and the raw flags (``EKF flags 0x00a7``).
         """
         link = self._require_link()
         fresh_s = max(0.5, 3.0 / self.pose_rate_hz)
 
         def ready(snapshot: LinkSnapshot) -> bool:
             t = snapshot.telemetry
-            return t.ready and t.pose is not None and self._clock() - t.pose.time_s <= fresh_s
+            return (
+                t.ready
+                and not t.not_ready
+                and t.pose is not None
+                and self._clock() - t.pose.time_s <= fresh_s
+            )
 
         if link.wait_for(ready, self._clock() + timeout_s):
             return
@@ -337,16 +347,15 @@ class MavlinkBridge:
         if not telemetry.link_ok:
             raise LinkLost(self.vehicle_id, "link lost while waiting for the estimator")
         flags = link.snapshot.stats.ekf_flags
-        missing = []
-        if not telemetry.ready:
-            missing.append(
-                "estimator not ready" + ("" if flags is None else f" (EKF flags 0x{flags:04x})")
-            )
-        if telemetry.pose is None:
-            missing.append("no LOCAL_POSITION_NED")
-        elif self._clock() - telemetry.pose.time_s > fresh_s:
+        missing = list(telemetry.not_ready)
+        if telemetry.pose is not None and self._clock() - telemetry.pose.time_s > fresh_s:
             missing.append("pose is stale")
-        raise BridgeError(self.vehicle_id, f"not ready after {timeout_s:g} s: {', '.join(missing)}")
+        if not missing:  # became ready just now
+            missing.append("not ready at the deadline")
+        raw = "" if flags is None else f" (EKF flags 0x{flags:04x})"
+        raise BridgeError(
+            self.vehicle_id, f"not ready after {timeout_s:.3g} s: {', '.join(missing)}{raw}"
+        )
 
     # ---- commands --------------------------------------------------------------------
 
@@ -389,33 +398,55 @@ class MavlinkBridge:
         )
 
     def takeoff(self, altitude_m: float, timeout_s: float) -> None:
-        """Climb to ``altitude_m`` above the take-off point (returns on the ACK).
+        """Climb to ``altitude_m`` above home (returns on the ACK).
 
-        ArduCopter takes the relative altitude in param7 (in GUIDED, armed). PX4 takes
-        an altitude above mean sea level: the bridge adds the local origin's altitude
-        from GLOBAL_POSITION_INT.
+        ArduCopter takes the height above home in param7 (in GUIDED, armed). PX4 takes
+        an altitude above mean sea level: the bridge adds its home's altitude
+        (GLOBAL_POSITION_INT ``alt - relative_alt``), from a message that came after the
+        vehicle armed, since PX4 sets its home again at arming (measured on v1.16 SITL:
+        0.2-0.4 m off the EKF origin). PX4 then flies AUTO.TAKEOFF and ends in
+        AUTO.LOITER, no longer in OFFBOARD: ``Telemetry.taking_off`` shows the climb.
 
         Raises:
             ValueError: If ``altitude_m`` is not positive and finite.
-            BridgeError: PX4 without a known origin altitude.
+            BridgeError: PX4 without a home altitude (no GLOBAL_POSITION_INT yet).
+            CommandTimeout: PX4 armed, and no GLOBAL_POSITION_INT since within the timeout.
             CommandRejected, CommandTimeout: As for every command.
         """
         if not (math.isfinite(altitude_m) and altitude_m > 0.0):
             raise ValueError(f"altitude_m must be positive and finite, got {altitude_m}")
+        deadline = self._clock() + timeout_s
         if self.autopilot == "ardupilot":
             params = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(altitude_m))
         else:
-            home = self._require_link().snapshot.stats.home_altitude_amsl_m
-            if home is None:
-                raise BridgeError(
-                    self.vehicle_id,
-                    "PX4 takeoff needs the origin altitude (no GLOBAL_POSITION_INT yet)",
-                )
+            home = self._px4_home_altitude(deadline)
             nan = math.nan  # NaN: "current" for PX4's yaw, latitude and longitude
             params = (nan, 0.0, 0.0, nan, nan, nan, home + float(altitude_m))
-        self._command(
-            f"takeoff to {altitude_m:g} m", MAV_CMD_NAV_TAKEOFF, params, self._clock() + timeout_s
-        )
+        self._command(f"takeoff to {altitude_m:g} m", MAV_CMD_NAV_TAKEOFF, params, deadline)
+
+    def _px4_home_altitude(self, deadline: float) -> float:
+        """PX4's home altitude (AMSL, m), from after its arming if it is armed."""
+        link = self._require_link()
+        stats = link.snapshot.stats
+        if stats.home_altitude_amsl_m is None:
+            raise BridgeError(
+                self.vehicle_id, "PX4 takeoff needs the home altitude (no GLOBAL_POSITION_INT yet)"
+            )
+
+        def fresh(snapshot: LinkSnapshot) -> bool:
+            s = snapshot.stats
+            return s.armed_since_s is None or (
+                s.home_altitude_time_s is not None and s.home_altitude_time_s > s.armed_since_s
+            )
+
+        if not link.wait_for(fresh, deadline):
+            raise CommandTimeout(
+                self.vehicle_id,
+                "PX4 takeoff: no GLOBAL_POSITION_INT since arming (PX4 sets its home at arming)",
+            )
+        home = link.snapshot.stats.home_altitude_amsl_m
+        assert home is not None
+        return home
 
     def land(self, timeout_s: float) -> None:
         """Switch to LAND (and stop the setpoint stream, whatever the answer).

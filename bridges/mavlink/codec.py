@@ -27,19 +27,59 @@ _TYPE_MASKS = {
 }
 MAV_FRAME_LOCAL_NED = 1
 
-# EKF_STATUS_REPORT.flags (ArduPilot) and ESTIMATOR_STATUS.flags (PX4) share these bits.
+# EKF_STATUS_REPORT.flags (ArduPilot, EKF_STATUS_FLAGS) and ESTIMATOR_STATUS.flags (PX4,
+# ESTIMATOR_STATUS_FLAGS) agree on bits 1..512 and differ above, and the two autopilots
+# set bit 128 in different situations:
+# * ArduPilot sets EKF_CONST_POS_MODE while its EKF has no position aiding (measured on
+#   ArduCopter 4.7 SITL: 0x00a7 for the ~35 s until "EKF3 IMU0 is using GPS", then 0x033f);
+#   1024 is EKF_UNINITIALIZED (never healthy yet), 32768 EKF_GPS_GLITCHING.
+# * PX4's EKF2 (v1.16) sets ESTIMATOR_CONST_POS_MODE whenever the vehicle is at rest
+#   (``const_pos_mode = fake_pos || valid_fake_pos || vehicle_at_rest``), so a healthy
+#   PX4 on the ground reports 0x03ff; in flight 0x037f / 0x033f (measured, SIH SITL);
+#   1024 is ESTIMATOR_GPS_GLITCH and 2048 ESTIMATOR_ACCEL_ERROR.
 EKF_ATTITUDE = 1
 EKF_VELOCITY_HORIZ = 2
+EKF_VELOCITY_VERT = 4
+EKF_POS_HORIZ_REL = 8
 EKF_POS_HORIZ_ABS = 16
+EKF_POS_VERT_ABS = 32
 EKF_CONST_POS_MODE = 128
-EKF_UNINITIALIZED = 1024
-EKF_READY_FLAGS = EKF_ATTITUDE | EKF_VELOCITY_HORIZ | EKF_POS_HORIZ_ABS
+EKF_UNINITIALIZED = 1024  # ArduPilot
+EKF_GPS_GLITCHING = 32768  # ArduPilot
+PX4_GPS_GLITCH = 1024
+PX4_ACCEL_ERROR = 2048
+EKF_READY_FLAGS = EKF_ATTITUDE | EKF_VELOCITY_HORIZ | EKF_POS_HORIZ_REL | EKF_POS_HORIZ_ABS
+
+_MISSING_NAMES = (
+    (EKF_ATTITUDE, "EKF: no attitude"),
+    (EKF_VELOCITY_HORIZ, "EKF: no horizontal velocity"),
+    (EKF_POS_HORIZ_REL, "EKF: no relative horizontal position"),
+    (EKF_POS_HORIZ_ABS, "EKF: no absolute horizontal position"),
+)
+_BAD_NAMES: dict[str, tuple[tuple[int, str], ...]] = {
+    "ardupilot": (
+        (EKF_CONST_POS_MODE, "EKF: constant-position mode (no position aiding)"),
+        (EKF_UNINITIALIZED, "EKF: not initialised yet"),
+        (EKF_GPS_GLITCHING, "EKF: GPS glitching"),
+    ),
+    "px4": (
+        (PX4_GPS_GLITCH, "EKF: GPS glitch"),
+        (PX4_ACCEL_ERROR, "EKF: bad accelerometer data"),
+    ),
+}
+
+# GPS_RAW_INT.fix_type (GPS_FIX_TYPE).
+GPS_FIX_NO_GPS = 0
+GPS_FIX_3D = 3
+_GPS_FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D fix"}
 
 # SYS_STATUS sensor bits.
 MAV_SYS_STATUS_PREARM_CHECK = 1 << 28
 
 MAV_LANDED_STATE_UNDEFINED = 0
 MAV_LANDED_STATE_ON_GROUND = 1
+MAV_LANDED_STATE_IN_AIR = 2
+MAV_LANDED_STATE_TAKEOFF = 3
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 UINT16_UNKNOWN = 0xFFFF
@@ -121,13 +161,48 @@ def pose_from_local_position_ned(
     )
 
 
-def ekf_ready(flags: int) -> bool:
-    """Whether EKF flags show attitude, horizontal velocity and absolute position."""
-    return (
-        flags & EKF_READY_FLAGS == EKF_READY_FLAGS
-        and not flags & EKF_CONST_POS_MODE
-        and not flags & EKF_UNINITIALIZED
-    )
+def estimator_problems(flags: int, autopilot: str = "ardupilot") -> tuple[str, ...]:
+    """What an estimator report says the vehicle still lacks, by name; () when ready.
+
+    Ready is attitude, horizontal velocity and horizontal position (relative and
+    absolute) with nothing wrong, each read in the autopilot's own terms: ArduPilot's
+    EKF_STATUS_REPORT (constant-position mode, never initialised and GPS glitching are
+    problems) or PX4's ESTIMATOR_STATUS (GPS glitch and accelerometer error are; its
+    constant-position bit is set whenever the vehicle is at rest and is not).
+
+    Args:
+        flags: ``EKF_STATUS_REPORT.flags`` (ArduPilot) or ``ESTIMATOR_STATUS.flags`` (PX4).
+        autopilot: ``"ardupilot"`` or ``"px4"``.
+
+    Raises:
+        ValueError: For another autopilot.
+    """
+    if autopilot not in _BAD_NAMES:
+        raise ValueError(f"autopilot must be 'ardupilot' or 'px4', got {autopilot!r}")
+    missing = [name for bit, name in _MISSING_NAMES if not flags & bit]
+    bad = [name for bit, name in _BAD_NAMES[autopilot] if flags & bit]
+    return (*missing, *bad)
+
+
+def ekf_ready(flags: int, autopilot: str = "ardupilot") -> bool:
+    """Whether an estimator report shows a usable position (:func:`estimator_problems`)."""
+    return not estimator_problems(flags, autopilot)
+
+
+def gps_fix_problem(fix_type: int, satellites: int) -> str | None:
+    """What a GPS_RAW_INT says is missing for a 3D position fix, or None.
+
+    ``fix_type`` 0 (no GPS at all: e.g. a vehicle on external navigation) is no problem
+    of the GPS; the estimator's flags say whether the vehicle has a position anyway.
+
+    Args:
+        fix_type: ``GPS_RAW_INT.fix_type`` (GPS_FIX_TYPE).
+        satellites: ``GPS_RAW_INT.satellites_visible`` (255: unknown).
+    """
+    if fix_type == GPS_FIX_NO_GPS or fix_type >= GPS_FIX_3D:
+        return None
+    sats = "" if satellites == 255 else f", {satellites} satellites"
+    return f"GPS: {_GPS_FIX_NAMES.get(fix_type, f'fix type {fix_type}')}{sats}"
 
 
 def prearm_ok(present: int, enabled: int, health: int) -> bool:
@@ -170,6 +245,16 @@ def landed_from_state(landed_state: int) -> bool | None:
     return landed_state == MAV_LANDED_STATE_ON_GROUND
 
 
+def taking_off_from_state(landed_state: int) -> bool:
+    """Whether EXTENDED_SYS_STATE says the autopilot's own takeoff is in progress.
+
+    ArduCopter reports TAKEOFF from the first climb until the takeoff altitude is
+    reached, then IN_AIR (measured on 4.7 SITL: 6.1 s for 3 m); PX4 from "Takeoff
+    detected" until about when AUTO.TAKEOFF gives way to AUTO.LOITER.
+    """
+    return landed_state == MAV_LANDED_STATE_TAKEOFF
+
+
 def vision_fields(pose: Pose) -> tuple[int, tuple[float, float, float], float]:
     """(usec, NED position, NED yaw) of a VISION_POSITION_ESTIMATE for ``pose``.
 
@@ -203,10 +288,13 @@ __all__ = [
     "battery_fraction",
     "battery_status_voltage",
     "ekf_ready",
+    "estimator_problems",
+    "gps_fix_problem",
     "landed_from_state",
     "pose_from_local_position_ned",
     "prearm_ok",
     "setpoint_to_wire",
     "sys_status_voltage",
+    "taking_off_from_state",
     "vision_fields",
 ]

@@ -46,7 +46,14 @@ from bridges.base import (
     Telemetry,
 )
 from bridges.mavlink import codec, params
-from bridges.mavlink.modes import Autopilot, ModeRequest, decode_mode
+from bridges.mavlink.modes import (
+    PX4_MAIN_AUTO,
+    PX4_SUB_TAKEOFF,
+    Autopilot,
+    ModeRequest,
+    decode_mode,
+    px4_split,
+)
 
 _log = logging.getLogger(__name__)
 
@@ -99,8 +106,9 @@ class MavlinkStats:
         commands_retried: COMMAND_LONG resends after an ACK timeout.
         ekf_flags: Latest EKF_STATUS_REPORT / ESTIMATOR_STATUS flags, or None.
         streaming_since_s: Station time the current setpoint stream began, or None.
-        home_altitude_amsl_m: Altitude of the local origin (from GLOBAL_POSITION_INT
-            ``alt - relative_alt``), or None if unknown.
+        home_altitude_amsl_m: Altitude (AMSL, m) of the vehicle's home: GLOBAL_POSITION_INT
+            ``alt - relative_alt`` (both autopilots give ``relative_alt`` above home),
+            or None if unknown.
         time_s: Station time of this snapshot.
         signed_messages: Messages from the target whose signature verified with the key.
         wrongly_signed: Signed messages whose signature did not verify with the key
@@ -124,6 +132,11 @@ class MavlinkStats:
     time_s: float = 0.0
     signed_messages: int = 0
     wrongly_signed: int = 0
+    home_altitude_time_s: float | None = None
+    """Station time of the GLOBAL_POSITION_INT ``home_altitude_amsl_m`` comes from."""
+    armed_since_s: float | None = None
+    """Station time of the first heartbeat of the current armed period (None: disarmed).
+    PX4 sets its home again when it arms: a home altitude older than this is stale."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -420,12 +433,16 @@ class MavlinkLink:
         self._mode_name = "UNKNOWN"
         self._armed = False
         self._landed: bool | None = None
+        self._landed_state_takeoff = False
         self._ekf_flags: int | None = None
+        self._gps_problem: str | None = None
         self._prearm_ok: bool | None = None
         self._battery_fraction: float | None = None
         self._battery_voltage_v: float | None = None
         self._pose: Pose | None = None
         self._home_amsl_m: float | None = None
+        self._home_amsl_time_s: float | None = None
+        self._armed_since_s: float | None = None
         self._setpoint_wire: codec.SetpointWire | None = None
         self._next_setpoint_s = math.inf
         self._last_setpoint_s: float | None = None
@@ -702,6 +719,10 @@ class MavlinkLink:
         self._custom_mode = int(msg.custom_mode)
         self._mode, self._mode_name = decode_mode(self._autopilot, self._custom_mode)
         self._armed = bool(msg.base_mode & codec.MAV_MODE_FLAG_SAFETY_ARMED)
+        if not self._armed:
+            self._armed_since_s = None
+        elif self._armed_since_s is None:
+            self._armed_since_s = now
         active = self._active
         if active is None or active.sends == 0:
             return
@@ -750,12 +771,17 @@ class MavlinkLink:
 
     def _on_extended_sys_state(self, msg: Any, now: float) -> None:
         self._landed = codec.landed_from_state(msg.landed_state)
+        self._landed_state_takeoff = codec.taking_off_from_state(msg.landed_state)
+
+    def _on_gps_raw_int(self, msg: Any, now: float) -> None:
+        self._gps_problem = codec.gps_fix_problem(int(msg.fix_type), int(msg.satellites_visible))
 
     def _on_ekf_flags(self, msg: Any, now: float) -> None:
         self._ekf_flags = int(msg.flags)
 
     def _on_global_position_int(self, msg: Any, now: float) -> None:
         self._home_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
+        self._home_amsl_time_s = now
 
     def _on_param_value(self, msg: Any, now: float) -> None:
         if not self._param_reads:
@@ -800,6 +826,7 @@ class MavlinkLink:
         "SYS_STATUS": _on_sys_status,
         "BATTERY_STATUS": _on_battery_status,
         "EXTENDED_SYS_STATE": _on_extended_sys_state,
+        "GPS_RAW_INT": _on_gps_raw_int,
         "EKF_STATUS_REPORT": _on_ekf_flags,
         "ESTIMATOR_STATUS": _on_ekf_flags,
         "GLOBAL_POSITION_INT": _on_global_position_int,
@@ -1113,12 +1140,39 @@ class MavlinkLink:
 
     # ---- publishing ------------------------------------------------------------------
 
-    def _ready(self) -> bool:
+    def _estimator_problems(self) -> tuple[str, ...]:
+        """What the estimator lacks, in the autopilot's own terms (() when ready)."""
         if self._ekf_flags is not None:
-            return codec.ekf_ready(self._ekf_flags)
-        return bool(self._prearm_ok)
+            return codec.estimator_problems(self._ekf_flags, self._autopilot)
+        if self._prearm_ok:
+            return ()
+        report = "EKF_STATUS_REPORT" if self._autopilot == "ardupilot" else "ESTIMATOR_STATUS"
+        if self._prearm_ok is None:
+            return (f"no {report} yet",)
+        return (f"no {report} yet, SYS_STATUS pre-arm checks failing",)
+
+    def _not_ready(self, estimator: tuple[str, ...]) -> tuple[str, ...]:
+        """Everything the vehicle still lacks: the estimator's problems, the GPS fix
+        where the estimator has no absolute position (with a position from elsewhere
+        the GPS does not matter), and the pose stream."""
+        out = list(estimator)
+        if self._gps_problem is not None and (
+            self._ekf_flags is None or not self._ekf_flags & codec.EKF_POS_HORIZ_ABS
+        ):
+            out.append(self._gps_problem)
+        if self._pose is None:
+            out.append("no LOCAL_POSITION_NED yet")
+        return tuple(out)
+
+    def _taking_off(self) -> bool:
+        if self._autopilot == "px4" and self._custom_mode is not None:
+            main, sub = px4_split(self._custom_mode)
+            if main == PX4_MAIN_AUTO and sub == PX4_SUB_TAKEOFF:
+                return True
+        return self._landed_state_takeoff
 
     def _build_snapshot(self, now: float, *, alive: bool) -> LinkSnapshot:
+        estimator = self._estimator_problems()
         telemetry = Telemetry(
             vehicle_id=self.vehicle_id,
             pose=self._pose,
@@ -1126,7 +1180,7 @@ class MavlinkLink:
             mode_name=self._mode_name,
             armed=self._armed,
             landed=(not self._armed) if self._landed is None else self._landed,
-            ready=self._ready(),
+            ready=not estimator,
             battery_fraction=self._battery_fraction,
             battery_voltage_v=self._battery_voltage_v,
             last_heartbeat_s=self._last_heartbeat_s,
@@ -1134,6 +1188,8 @@ class MavlinkLink:
             setpoints_sent=self._setpoints_sent,
             max_setpoint_gap_s=self._max_setpoint_gap_s,
             time_s=now,
+            not_ready=self._not_ready(estimator),
+            taking_off=self._taking_off(),
         )
         stats = MavlinkStats(
             **self._counts,
@@ -1141,6 +1197,8 @@ class MavlinkLink:
             ekf_flags=self._ekf_flags,
             streaming_since_s=self._streaming_since_s,
             home_altitude_amsl_m=self._home_amsl_m,
+            home_altitude_time_s=self._home_amsl_time_s,
+            armed_since_s=self._armed_since_s,
             time_s=now,
         )
         return LinkSnapshot(telemetry, stats, alive)

@@ -599,7 +599,7 @@ def test_px4_offboard_streams_setpoints_first_and_reads_px4_modes() -> None:
         assert b.telemetry().mode_name == "AUTO.LOITER"
         intervals = {int(m.param1) for m in fake.commands(511)}
         assert {32, 230, 33} <= intervals  # pose, ESTIMATOR_STATUS, GLOBAL_POSITION_INT
-        with pytest.raises(BridgeError, match="origin altitude"):
+        with pytest.raises(BridgeError, match="home altitude"):
             b.takeoff(2.0, 1.0)  # PX4 wants AMSL: unknown until GLOBAL_POSITION_INT
         fake.send(fake.tx.global_position_int_encode(0, 0, 0, 490_500, -500, 0, 0, 0, 0))
         wait_until(lambda: b.stats().home_altitude_amsl_m is not None, 1.0, "origin altitude")
