@@ -30,6 +30,12 @@ from typing import Protocol
 
 import numpy as np
 
+from groundstation.control.committed import (
+    CommittedPlan,
+    SafetyFilter,
+    braking_plan,
+    half_slack,
+)
 from groundstation.control.model import DoubleIntegrator, TerminalDesign
 from groundstation.control.params import AdmmParams, FlockParams, StopRule
 from groundstation.control.problem import (
@@ -56,6 +62,10 @@ class StateAnnouncement:
         k: Sample index.
         state: (2m,) measured state x_j(k).
         plan: (H, 2m) j's shifted consensus plan z_j for t = 1..H.
+        committed: (H, 2m) j's committed plan seen from k (:mod:`~groundstation.control.committed`),
+            or None without the safety filter.
+        coupled: Whether the receiver is in N_j(k) (takes part in P_j); False for a vehicle
+            that is only within the safety range and gets the committed plan alone.
     """
 
     sender: int
@@ -63,6 +73,8 @@ class StateAnnouncement:
     k: int
     state: FloatArray
     plan: FloatArray
+    committed: FloatArray | None = None
+    coupled: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,8 +158,16 @@ class LocalResult:
         solver_ms: Time spent in the QP solver this step.
         solves: Solves of P_i this step.
         plan_mps2: (H, m) the whole planned input sequence u_i(k..k+H-1|k), each inside
-            ū; ``input_mps2`` is its first row. What a runtime may apply, shifted
+            ū; ``input_mps2`` is its first row. With the safety filter it is the
+            committed plan, which ends at rest. What a runtime may apply, shifted
             (33), in steps whose result comes too late.
+        filtered: The safety filter changed the first input of ADMM's plan.
+        kept: The vehicle flies its previous commitment: a vehicle in its safety range
+            sent no fresh plan, or the filter's QP failed.
+        relaxed: The filter relaxed rows the shifted commitment could not meet.
+        half_slack_m: (j, s) per vehicle j in the safety range: how much farther than
+            r_n/2 from the pair's midpoint the executed position lies (its share of the
+            pair's margin beyond r_n).
     """
 
     input_mps2: FloatArray
@@ -156,6 +176,10 @@ class LocalResult:
     solver_ms: float
     solves: int
     plan_mps2: FloatArray
+    filtered: bool = False
+    kept: bool = False
+    relaxed: bool = False
+    half_slack_m: tuple[tuple[int, float], ...] = ()
 
 
 STRUCTURES_KEPT = 6
@@ -204,6 +228,11 @@ class LocalController:
         r_sep[0] = r_plan - alpha_m  # (14): relaxed at the first predicted step
         self._r_sep = tuple(r_sep)
         self._backend: Backend = backend
+        self._filter = (
+            SafetyFilter(flock, flock.r_sep_m + admm.margin_m, backend)
+            if admm.safety_filter
+            else None
+        )
         # (structure, workspace) by member count, most recently used last; at most
         # STRUCTURES_KEPT of them.
         self._cache: OrderedDict[int, tuple[ProblemStructure, QpWorkspace]] = OrderedDict()
@@ -212,6 +241,8 @@ class LocalController:
     def reset(self) -> None:
         """Forget plans, multipliers and warm starts."""
         self._own_inputs: FloatArray | None = None  # u_ii of the plan applied last, (H, m)
+        self._committed: CommittedPlan | None = None  # the plan this vehicle keeps to
+        self._recent: dict[int, CommittedPlan] = {}  # commitments of the last H steps, by k
         self._previous_lam: dict[int, FloatArray] = {}
         for _, ws in self._cache.values():
             ws.reset()
@@ -305,15 +336,67 @@ class LocalController:
             inputs.append(u)
         return np.array(states), np.array(inputs)
 
+    def commitment(self, k: int, state: FloatArray) -> CommittedPlan:
+        """The plan this vehicle keeps to, seen from step ``k`` (braking to rest from
+        ``state`` before it has committed to any)."""
+        if self._committed is None or self._committed.k > k:
+            self._commit(braking_plan(k, np.asarray(state, dtype=float), self._flock))
+        assert self._committed is not None
+        return self._committed.at(k)
+
+    def _commit(self, plan: CommittedPlan) -> None:
+        self._committed = plan
+        self._recent[plan.k] = plan
+        for old in [j for j in self._recent if j < plan.k - self._flock.horizon]:
+            del self._recent[old]
+
+    def adopt(self, applied_k: int | None) -> None:
+        """The runtime applied the result of step ``applied_k`` last (None: none yet).
+
+        A result that came too late was not applied: the vehicle flew the commitment
+        before it, and that is the one to keep to (and to announce) from now on.
+        """
+        if applied_k is None or self._committed is None or self._committed.k == applied_k:
+            return
+        plan = self._recent.get(applied_k)
+        if plan is not None:
+            self._committed = plan
+
     def announce(
-        self, k: int, state: FloatArray, reference_traj: FloatArray, neighbours: Sequence[int]
+        self,
+        k: int,
+        state: FloatArray,
+        reference_traj: FloatArray,
+        neighbours: Sequence[int],
+        in_range: Sequence[int] = (),
     ) -> list[StateAnnouncement]:
-        """Messages with x_i(k) and the warm plan for each neighbour (line 5)."""
+        """Messages with x_i(k) and the warm plan for each neighbour (line 5).
+
+        With the safety filter, every vehicle ``in_range`` (the safety range, a superset
+        of the neighbours) gets the committed plan too; those outside N_i(k) get it
+        alone (``coupled`` False).
+        """
         self._k = k
         self._state = np.asarray(state, dtype=float)
         warm, self._warm_inputs = self.warm_plan(self._state, reference_traj)
         self._warm = frozen_array(warm)
-        return [StateAnnouncement(self.vehicle, j, k, self._state, self._warm) for j in neighbours]
+        committed = None
+        self._in_range: tuple[int, ...] = ()
+        if self._filter is not None:
+            self._own_commitment = self.commitment(k, self._state)
+            committed = self._own_commitment.states
+            self._in_range = tuple(sorted(set(in_range) | set(neighbours)))
+        out = [
+            StateAnnouncement(self.vehicle, j, k, self._state, self._warm, committed)
+            for j in neighbours
+        ]
+        coupled = set(neighbours)
+        out += [
+            StateAnnouncement(self.vehicle, j, k, self._state, self._warm, committed, False)
+            for j in self._in_range
+            if j not in coupled
+        ]
+        return out
 
     # -- phase 1 -------------------------------------------------------------------------
     def begin_step(
@@ -323,8 +406,15 @@ class LocalController:
         obstacle_position_m: FloatArray,
         obstacle_radius_m: FloatArray,
     ) -> None:
-        """Set up P_i for this step from the neighbours' announcements."""
-        anns = sorted((a for a in announcements if a.k == self._k), key=lambda a: a.sender)
+        """Set up P_i for this step from the neighbours' announcements.
+
+        Announcements of vehicles only in the safety range (``coupled`` False) and the
+        committed plans of all are kept for the safety filter.
+        """
+        current = [a for a in announcements if a.k == self._k]
+        self._commitments = {a.sender: a.committed for a in current if a.committed is not None}
+        self._filter_obstacles = (obstacle_position_m, obstacle_radius_m)
+        anns = sorted((a for a in current if a.coupled), key=lambda a: a.sender)
         self._members = (self.vehicle, *(a.sender for a in anns))
         d = len(self._members)
         st = self.structure(d)
@@ -449,7 +539,8 @@ class LocalController:
 
     # -- phase 5 -------------------------------------------------------------------------
     def finish_step(self) -> LocalResult:
-        """u_i(k) from the last solve (line 11), or the fallback (33)/braking."""
+        """u_i(k) from the last solve (line 11), or the fallback (33)/braking, passed
+        through the safety filter when it is on."""
         ubar = self._flock.max_accel_mps2
         self._previous_lam = {j: self._lam[a].copy() for a, j in enumerate(self._members)}
         fallback = self._solved_inputs is None
@@ -458,13 +549,84 @@ class LocalController:
         assert inputs is not None
         self._own_inputs = inputs
         plan = _saturate_rows(np.array(inputs, dtype=float), ubar)
+        if self._filter is None:
+            return LocalResult(
+                frozen_array(plan[0]),
+                fallback,
+                self._infeasible,
+                self._solver_ms,
+                self._solves,
+                frozen_array(plan),
+            )
+        return self._filtered(plan, fallback)
+
+    def _filtered(self, nominal: FloatArray, fallback: bool) -> LocalResult:
+        """Commit to the plan nearest ``nominal`` that keeps every half (or keep the last)."""
+        assert self._filter is not None
+        own = self._own_commitment
+        missing = [j for j in self._in_range if j not in self._commitments]
+        if missing:
+            # No fresh plan of a vehicle in range: commit to nothing new.
+            return self._keep(own, fallback)
+        others = sorted(self._commitments)
+        m = self._flock.dim
+        others_m = (
+            np.stack([self._commitments[j][:, :m] for j in others])
+            if others
+            else np.zeros((0, self._flock.horizon, m))
+        )
+        result = self._filter.solve(
+            self._k, self._state, nominal, own, others_m, *self._filter_obstacles
+        )
+        self._solver_ms += result.solve_ms
+        if result.fallback:
+            return self._keep(own, fallback, relaxed=result.relaxed)
+        self._commit(result.plan)
         return LocalResult(
-            frozen_array(plan[0]),
+            frozen_array(result.plan.inputs[0]),
             fallback,
             self._infeasible,
             self._solver_ms,
             self._solves,
-            frozen_array(plan),
+            result.plan.inputs,
+            filtered=result.changed,
+            relaxed=result.relaxed,
+            half_slack_m=tuple(
+                (j, float(s)) for j, s in zip(others, result.half_slack_m, strict=True)
+            ),
+        )
+
+    def _keep(self, own: CommittedPlan, fallback: bool, *, relaxed: bool = False) -> LocalResult:
+        """Fly the commitment ``own`` (seen from this step): nothing new is committed."""
+        self._commit(own)
+        m = self._flock.dim
+        others = sorted(self._commitments)
+        slack: tuple[tuple[int, float], ...] = ()
+        if others:
+            others_m = np.stack([self._commitments[j][:, :m] for j in others])
+            values = half_slack(own.positions_m[0], own, others_m, self._flock.r_sep_m)
+            slack = tuple((j, float(v)) for j, v in zip(others, values, strict=True))
+        return LocalResult(
+            frozen_array(own.next_input),
+            fallback,
+            self._infeasible,
+            self._solver_ms,
+            self._solves,
+            own.inputs,
+            filtered=True,
+            kept=True,
+            relaxed=relaxed,
+            half_slack_m=slack,
+        )
+
+    def skip_step(self, k: int, state: FloatArray) -> LocalResult:
+        """A step this controller does not finish (late, or departed): its vehicle flies
+        its commitment, seen from ``k``; nothing is committed and no λ is kept."""
+        own = self.commitment(k, state)
+        self._commit(own)
+        self._own_inputs = np.array(own.inputs, dtype=float)
+        return LocalResult(
+            frozen_array(own.next_input), True, 0, 0.0, 0, own.inputs, filtered=True, kept=True
         )
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,6 +22,7 @@ from groundstation.control.admm import (
     StateAnnouncement,
     stopping_vehicles,
 )
+from groundstation.control.committed import in_range, safety_range_m, separation_bound
 from groundstation.control.graph import neighbour_sets
 from groundstation.control.model import (
     DoubleIntegrator,
@@ -43,6 +45,25 @@ from groundstation.control.types import (
     Reference,
 )
 from groundstation.errors import ModelError
+
+
+@dataclass(frozen=True, slots=True)
+class StepFaults:
+    """What can go wrong in one distributed step, injected by tests.
+
+    Attributes:
+        max_iterations: Stop ADMM after this many iterations (overrides the cap).
+        lost: (sender, receiver) announcements that never arrive.
+        late: Controllers that do not finish this step: their vehicles fly their
+            commitments, and they take no part in ADMM.
+        departed: Controllers that are gone: like ``late``, and their commitments are
+            announced on their behalf (the runtime that flies them knows them).
+    """
+
+    max_iterations: int | None = None
+    lost: frozenset[tuple[int, int]] = frozenset()
+    late: frozenset[int] = frozenset()
+    departed: frozenset[int] = frozenset()
 
 
 class DmpcController:
@@ -95,12 +116,18 @@ class DmpcController:
         self._k = 0
 
     def step(
-        self, state: FlockState, reference: Reference, obstacles: Sequence[Obstacle]
+        self,
+        state: FlockState,
+        reference: Reference,
+        obstacles: Sequence[Obstacle],
+        *,
+        faults: StepFaults | None = None,
     ) -> ControlOutput:
         """One sample of Algorithm 1: ADMM rounds until (12) holds or the cap is hit.
 
         ``stats.iterations`` counts rounds (the most any vehicle ran),
-        ``stats.mean_vehicle_iterations`` the solves of P_i per vehicle.
+        ``stats.mean_vehicle_iterations`` the solves of P_i per vehicle. ``faults``
+        injects what a distributed run meets (tests of the safety filter).
         """
         start = time.perf_counter()
         n = state.n
@@ -118,11 +145,30 @@ class DmpcController:
             flock.dim,
         )
         neighbours = neighbour_sets(state.position_m, flock.r_comm_m)
+        faults = faults or StepFaults()
+        gone = faults.departed | faults.late
+        if gone:
+            # Controllers that take no part: nobody waits for their ADMM messages.
+            neighbours = [
+                () if i in gone else tuple(j for j in nb if j not in gone)
+                for i, nb in enumerate(neighbours)
+            ]
+        ranges = (
+            in_range(state.position_m, safety_range_m(flock))
+            if self.admm.safety_filter
+            else [[] for _ in range(n)]
+        )
         transport = InProcessTransport()
         k = self._k
         for i, ctrl in enumerate(self.controllers):
-            for msg in ctrl.announce(k, x[i], ref, neighbours[i]):
-                transport.send(msg)
+            if i in faults.departed:
+                # Its commitment is announced on its behalf (the runtime flies it).
+                for msg in ctrl.announce(k, x[i], ref, [], ranges[i]):
+                    transport.send(msg)
+                continue
+            for msg in ctrl.announce(k, x[i], ref, neighbours[i], ranges[i]):
+                if (msg.sender, msg.receiver) not in faults.lost:
+                    transport.send(msg)
         obstacles_of = vehicle_obstacles(
             obs_pos,
             obs_r,
@@ -141,11 +187,14 @@ class DmpcController:
         # (12) after each iteration, for the whole flock or per neighbourhood
         # (AdmmParams.stop); a vehicle that stops solves no more and its neighbours take
         # its last messages as final.
-        iterating = list(range(n))
+        iterating = [i for i in range(n) if i not in gone]
         neighbourhoods = dict(enumerate(neighbours))
         last: dict[int, float] = {}
         iterations = 0
-        for iterations in range(1, self.admm.max_iterations + 1):  # noqa: B007
+        cap = self.admm.max_iterations if faults.max_iterations is None else faults.max_iterations
+        for iterations in range(1, cap + 1):  # noqa: B007
+            if not iterating:
+                break
             for i in iterating:
                 for plan in self.controllers[i].solve():
                     transport.send(plan)
@@ -167,11 +216,15 @@ class DmpcController:
             if stopped:
                 for i in iterating:
                     self.controllers[i].neighbours_stopped(sorted(stopped))
-        residual = max(last.values())
-        self.last_residuals = [last[i] for i in range(n)]
+        residual = max(last.values(), default=0.0)
+        self.last_residuals = [last.get(i, 0.0) for i in range(n)]
         vehicle_iterations = [ctrl.iteration for ctrl in self.controllers]
 
-        results = [ctrl.finish_step() for ctrl in self.controllers]
+        results = [
+            ctrl.skip_step(k, x[i]) if i in gone else ctrl.finish_step()
+            for i, ctrl in enumerate(self.controllers)
+        ]
+        self.last_results = results
         self._k += 1
         u = np.vstack([r.input_mps2 for r in results])
         mask = np.array([r.fallback for r in results])
@@ -184,5 +237,11 @@ class DmpcController:
             solver_ms=float(sum(r.solver_ms for r in results)),
             fallbacks=int(mask.sum()),
             infeasible=int(sum(r.infeasible for r in results)),
+            filtered=sum(r.filtered for r in results),
+            kept=sum(r.kept for r in results),
+            relaxed=sum(r.relaxed for r in results),
+            separation_bound_m=separation_bound(
+                [r.half_slack_m for r in results], flock.r_sep_m + self.admm.margin_m
+            ),
         )
         return ControlOutput(u, stats, mask)

@@ -81,6 +81,11 @@ class AdmmParams:
             at their measured velocity (17). Where Assumption 2 holds there are none;
             where it does not (the paper's own parameters), a mate can otherwise close
             in unseen until it is too late to stop (docs/paper-notes.md).
+        safety_filter: Pass every vehicle's ADMM plan through its safety filter
+            (:mod:`~groundstation.control.committed`): each commits to a plan ending at rest
+            that keeps its half of every pair within the safety range 2 H T_s v̄ + r_n, so
+            flock mates stay r_n apart at every executed step whatever ADMM's residual.
+            False: the paper's controller alone.
     """
 
     rho: float = 1000.0
@@ -92,3 +97,4 @@ class AdmmParams:
     margin_m: float = 0.0
     stop: StopRule = "global"
     avoid_uncoordinated: bool = False
+    safety_filter: bool = True

@@ -121,6 +121,14 @@ class ControlStats:
         solver_ms: Wall time spent inside QP solver calls in milliseconds.
         fallbacks: Vehicles that applied a fallback input this step.
         infeasible: Local (or central) QPs reported infeasible or unsolved this step.
+        filtered: Vehicles whose safety filter changed ADMM's first input (DMPC with
+            the filter; :mod:`~groundstation.control.committed`).
+        kept: Vehicles that flew their previous commitment (no fresh plan of a vehicle
+            in range, a failed filter, a late or departed controller).
+        relaxed: Vehicles whose filter relaxed rows their shifted commitment missed.
+        separation_bound_m: What the safety filter guarantees for the executed step: the
+            smallest r_n + s_ij + s_ji over the pairs in range (s: each member's slack
+            on its half); inf without the filter or without pairs.
     """
 
     iterations: int = 1
@@ -131,6 +139,10 @@ class ControlStats:
     solver_ms: float = 0.0
     fallbacks: int = 0
     infeasible: int = 0
+    filtered: int = 0
+    kept: int = 0
+    relaxed: int = 0
+    separation_bound_m: float = float("inf")
 
 
 @dataclass(frozen=True, slots=True)

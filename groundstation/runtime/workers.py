@@ -38,6 +38,7 @@ from groundstation.control.admm import (
     StateAnnouncement,
     stopping_vehicles,
 )
+from groundstation.control.committed import in_range, safety_range_m
 from groundstation.control.dmpc import DmpcController
 from groundstation.control.graph import neighbour_sets
 from groundstation.control.model import DoubleIntegrator
@@ -67,6 +68,11 @@ class StepCommand:
         obstacle_radius_m: (n_o,) their radii.
         deadline_s: Station time by which the worker must have finished; it stops
             waiting for silent neighbours then.
+        in_range: The vehicles under flock control within the safety range (their
+            committed plans are exchanged; :mod:`~groundstation.control.committed`).
+        applied_k: The step whose result of this worker was applied last (None: none);
+            a result that came too late was not, and its vehicle flew the commitment
+            before it.
     """
 
     k: int
@@ -76,6 +82,8 @@ class StepCommand:
     obstacle_position_m: FloatArray
     obstacle_radius_m: FloatArray
     deadline_s: float
+    in_range: tuple[int, ...] = ()
+    applied_k: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,16 +239,19 @@ class ControllerWorker:
 
     def _step(self, cmd: StepCommand) -> tuple[LocalResult, int]:
         ctrl, k, deadline = self._ctrl, cmd.k, cmd.deadline_s
-        self._transport.send_all(ctrl.announce(k, cmd.state, cmd.reference_traj, cmd.neighbours))
+        ctrl.adopt(cmd.applied_k)
+        self._transport.send_all(
+            ctrl.announce(k, cmd.state, cmd.reference_traj, cmd.neighbours, cmd.in_range)
+        )
         anns = self._box.collect(
             lambda m: isinstance(m, StateAnnouncement) and m.k == k,
             lambda m: _later(m, k, 0),
-            cmd.neighbours,
+            tuple(sorted(set(cmd.neighbours) | set(cmd.in_range))),
             deadline,
             k,
         )
         ctrl.begin_step(cmd.reference_traj, anns, cmd.obstacle_position_m, cmd.obstacle_radius_m)
-        members = tuple(a.sender for a in anns)
+        members = tuple(a.sender for a in anns if a.coupled)
         iterations = 0
         for it in range(1, self._cap + 1):
             iterations = it
@@ -452,6 +463,7 @@ class ThreadedDmpc:
         self.fallback_reason: str | None = None
         """Why some workers run as threads here instead of in their child process."""
         self._k = 0
+        self._applied: dict[int, int] = {}  # vehicle → the step of its last result handed on
         self._current_k = -1  # the step under way (read by the children's reader threads)
         self._closing = False
 
@@ -522,6 +534,7 @@ class ThreadedDmpc:
     def reset(self) -> None:
         """Every worker forgets its plans, multipliers and warm starts before its next step."""
         self._ensure_started()
+        self._applied.clear()
         put_all(self._boxes, ((i, Reset()) for i in self._boxes))
 
     def kill_process_of(self, vehicle: int) -> None:
@@ -590,6 +603,11 @@ class ThreadedDmpc:
             avoid_uncoordinated=self.admm.avoid_uncoordinated,
         )
         nbrs = [tuple(active[b] for b in local[a]) for a in range(len(active))]
+        ranges = (
+            [tuple(active[b] for b in r) for r in in_range(positions, safety_range_m(flock))]
+            if self.admm.safety_filter and active
+            else [() for _ in active]
+        )
         commands = [
             (
                 i,
@@ -600,6 +618,8 @@ class ThreadedDmpc:
                     nbrs[a],
                     *obstacles_of[a],
                     worker_deadline,
+                    ranges[a],
+                    self._applied.get(i),
                 ),
             )
             for a, i in enumerate(active)
@@ -658,6 +678,8 @@ class ThreadedDmpc:
             if not iterating:
                 break
         for msg in finished.values():
+            if msg.result is not None:
+                self._applied[msg.sender] = msg.k
             if on_result is not None:
                 on_result(msg)
         waiting = running - finished.keys()
@@ -668,6 +690,8 @@ class ThreadedDmpc:
             if isinstance(got, WorkerResult) and got.k == k and got.sender in waiting:
                 finished[got.sender] = got
                 waiting.discard(got.sender)
+                if got.result is not None:
+                    self._applied[got.sender] = got.k
                 if on_result is not None:
                     on_result(got)
         inputs = {i: r.result.input_mps2 for i, r in finished.items() if r.result is not None}

@@ -55,9 +55,12 @@ def test_the_papers_experiment_parameters_let_mates_meet_unless_they_avoid_each_
     r_n = EXPERIMENT.r_sep_m
     # Seen only at r_c = 0.35 m while closing at 0.6 m/s with ū = 0.2: too late to stop
     # short of r_n (0.21 m here; 0.16 m in a flight of the experiment).
-    assert _closest_approach(AdmmParams()) < r_n - 0.02
+    paper = replace(AdmmParams(), safety_filter=False)
+    assert _closest_approach(paper) < r_n - 0.02
     # Avoided from 1.21 m as constant-velocity obstacles, then coordinated at r_c.
-    assert _closest_approach(replace(AdmmParams(), avoid_uncoordinated=True)) >= r_n
+    assert _closest_approach(replace(paper, avoid_uncoordinated=True)) >= r_n
+    # The safety filter's range is Assumption 2's: their committed plans keep r_n.
+    assert _closest_approach(AdmmParams()) >= r_n - 1e-6
 
 
 def test_with_assumption_2_there_is_nothing_to_avoid() -> None:

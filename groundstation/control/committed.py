@@ -1,0 +1,456 @@
+"""Committed plans: a separation guarantee that does not rest on ADMM's consensus.
+
+The paper keeps flock mates apart through the separation rows of every P_i and argues
+(Lemma 1, Theorem 1) that plans which agree to within ε of (12) stay apart after the
+first-step relaxation α of (14). Nothing bounds the disagreement after a capped number
+of iterations, so the executed steps can come closer than r_n − α. This module adds a
+layer beneath ADMM whose guarantee needs no consensus at all (docs/paper-notes.md,
+"Separation by committed plans", has the proof):
+
+* Every vehicle *commits* to a plan of H steps that ends at rest: states x(k+1..k+H) from
+  x(k), inputs inside ū, speeds inside v̄, p(k+H) = 0; after k+H it stays where it
+  stopped. It announces that plan, shifted to the current step (:meth:`CommittedPlan.at`),
+  to every vehicle within the *safety range* 2 H T_s v̄ + r_n (:func:`safety_range_m`):
+  two vehicles farther apart than that cannot come within r_n before the end of their
+  plans, whatever they commit to.
+* At each step, after ADMM has produced its nominal inputs (however far from consensus),
+  each vehicle i solves one small QP over its own inputs only (:class:`SafetyFilter`):
+  stay as close as possible to the nominal inputs (the first one above all) subject to
+  the model (3), the input and speed polygons, rest at the end, every static obstacle
+  at r_o, and for every vehicle j in range the half-space
+
+      η_ijᵀ (q_i(t) − c_ij(t)) >= r_n / 2,   t = 1..H,
+
+  where c_ij is the midpoint of the two announced plans and η_ij the unit direction from
+  j's to i's. Both members of the pair compute the same η and c from the same two
+  announcements, and each keeps its own half: the two new plans are at least r_n apart at
+  every step, and so are the executed positions, which are the plans' first states.
+* The shifted committed plan satisfies every row of the next step's QP (it is on its own
+  side of every slab it defines), so the QP stays feasible from step to step in the
+  model (3). Where a measured state differs from the plan (a real vehicle), rows the
+  shifted plan cannot meet are relaxed to what it achieves, with soft rows for the full
+  distance, as in P_i; a QP that fails is a value, and the vehicle then flies its
+  committed plan, which its neighbours planned around.
+* A vehicle that lacks a fresh announcement from any vehicle in range (a lost or late
+  message) commits to nothing new: it flies its committed plan, which the others have.
+  A late controller's vehicle does the same. A departed controller's vehicle flies its
+  last committed plan to rest; its plan is announced on its behalf.
+
+Pure numerics: no threads, no clocks.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from groundstation.control.geometry import inscribed_polytope
+from groundstation.control.model import DoubleIntegrator
+from groundstation.control.params import FlockParams
+from groundstation.control.problem import QpMatrices, RowKind, _relaxed_bounds
+from groundstation.control.solver import Backend, flock_workspace
+from groundstation.control.types import FloatArray, frozen_array
+
+FIRST_INPUT_WEIGHT = 1e4
+"""Weight of ||u(0) − u_nom(0)||² against 1 for each later input: the filter changes the
+applied input only where no plan ending at rest keeps the nominal one."""
+LATER_INPUT_DECAY = 0.5
+"""w_s = this ** s for s >= 1. Over 10 random starts of the paper scenario (ρ = 100,
+ε = 0.1) e(k) of the last 20 % was 5.698 with equal weights, 5.571 at 0.5, 5.583 at 0.3,
+5.595 at 0.7 (centralized MPC 5.562): with equal weights the committed plans brake early,
+and so must every neighbour's."""
+UNCHANGED_TOLERANCE_MPS2 = 1e-3
+"""A first input within this of the nominal one counts as unchanged: where the nominal
+first input is safe, the weight :data:`FIRST_INPUT_WEIGHT` moves it by ~1e-4 m/s² at most
+(the later inputs' pull on it)."""
+_DAQP_EQUALITY = 5  # DAQP's sense flag of an equality row
+_INFINITY = 1e30
+_PRIMAL_TOL = 1e-7  # m: rows (distances, speeds) hold to this
+
+
+def safety_range_m(flock: FlockParams) -> float:
+    """2 H T_s v̄ + r_n: vehicles farther apart cannot meet within their committed plans.
+
+    A plan of H steps moves a vehicle at most H T_s v̄ (every speed of the plan is inside
+    v̄, and (3) integrates positions with the mean of two consecutive speeds); after H it
+    is at rest. This is Assumption 2's range with H for H + 1 (the plan's own length).
+    """
+    return 2.0 * flock.horizon * flock.sample_time_s * flock.max_speed_mps + flock.r_sep_m
+
+
+@dataclass(frozen=True, slots=True)
+class CommittedPlan:
+    """A plan a vehicle committed to at step ``k``, ending at rest.
+
+    Attributes:
+        k: The step it was committed at (its states start at k + 1).
+        states: (H, 2m) x(k+1..k+H).
+        inputs: (H, m) u(k..k+H−1).
+    """
+
+    k: int
+    states: FloatArray
+    inputs: FloatArray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "states", frozen_array(self.states))
+        object.__setattr__(self, "inputs", frozen_array(self.inputs))
+
+    @property
+    def horizon(self) -> int:
+        """H."""
+        return int(self.states.shape[0])
+
+    def at(self, k: int) -> CommittedPlan:
+        """The same plan seen from step ``k`` >= ``self.k``: the steps already flown dropped,
+        the rest (zero input, the last state) appended."""
+        shift = k - self.k
+        if shift < 0:
+            raise ValueError(f"plan of step {self.k} cannot be seen from step {k}")
+        if shift == 0:
+            return self
+        h = self.horizon
+        keep = max(0, h - shift)
+        rest = self.states[-1].copy()
+        m = self.inputs.shape[1]
+        rest[m:] = 0.0
+        states = np.vstack([self.states[h - keep :], np.tile(rest, (h - keep, 1))])
+        inputs = np.vstack([self.inputs[h - keep :], np.zeros((h - keep, m))])
+        return CommittedPlan(k, states, inputs)
+
+    @property
+    def next_input(self) -> FloatArray:
+        """u(k) of the plan: what its vehicle applies when it commits to nothing new."""
+        return self.inputs[0]
+
+    @property
+    def positions_m(self) -> FloatArray:
+        """(H, m) positions q(k+1..k+H)."""
+        return self.states[:, : self.inputs.shape[1]]
+
+
+def rollout(model: DoubleIntegrator, x0: FloatArray, inputs: FloatArray) -> FloatArray:
+    """States (H, 2m) of (3) from ``x0`` under ``inputs`` (H, m)."""
+    m, ts = model.dim, model.sample_time_s
+    out = np.empty((inputs.shape[0], 2 * m))
+    q = np.array(x0[:m], dtype=float)
+    p = np.array(x0[m:], dtype=float)
+    for s, u in enumerate(np.asarray(inputs, dtype=float)):
+        q = q + ts * p + 0.5 * ts * ts * u  # (3)
+        p = p + ts * u
+        out[s, :m] = q
+        out[s, m:] = p
+    return out
+
+
+def braking_plan(k: int, x0: FloatArray, flock: FlockParams) -> CommittedPlan:
+    """Brake along −p inside the input polygon until at rest, then stay: the plan a vehicle
+    commits to before it has any (it ends at rest if ū H T_s allows it)."""
+    model = DoubleIntegrator(flock.dim, flock.sample_time_s)
+    poly = inscribed_polytope(flock.dim, flock.polygon_sides)
+    umax = poly.offset * flock.max_accel_mps2
+    m, ts = flock.dim, flock.sample_time_s
+    p = np.array(x0[m:], dtype=float)
+    inputs = np.zeros((flock.horizon, m))
+    for s in range(flock.horizon):
+        speed = float(np.linalg.norm(p))
+        if speed < 1e-12:
+            break
+        u = -p / speed * min(umax, speed / ts)
+        inputs[s] = u
+        p = p + ts * u
+    return CommittedPlan(k, rollout(model, x0, inputs), inputs)
+
+
+@dataclass(frozen=True, slots=True)
+class FilterResult:
+    """What the safety filter made of one vehicle's nominal inputs.
+
+    Attributes:
+        plan: The plan committed now (its first input is the one to apply).
+        changed: The first input differs from the nominal one.
+        fallback: The filter's QP failed (or the vehicle lacked a fresh plan of a vehicle
+            in range) and the vehicle flies its previous commitment.
+        relaxed: Rows were relaxed to what the shifted commitment achieves (the measured
+            state left the plan, or a moving obstacle closes in on a plan at rest).
+        half_slack_m: (j,) per vehicle in range, how much farther than r_n/2 from the
+            pair's midpoint the new plan's first position is (its share of the pair's
+            margin beyond r_n at the executed step); inf for none.
+        solve_ms: Time in the QP solver.
+    """
+
+    plan: CommittedPlan
+    changed: bool
+    fallback: bool
+    relaxed: bool
+    half_slack_m: FloatArray
+    solve_ms: float
+
+
+class SafetyFilter:
+    """Vehicle i's filter: nominal inputs in, a committed plan that keeps its half out.
+
+    Its cost is Σ_s w_s ||u(s) − u_nom(s)||² with w_0 = :data:`FIRST_INPUT_WEIGHT` and
+    w_s = :data:`LATER_INPUT_DECAY` ** s after: the applied input moves only where no plan
+    ending at rest keeps the nominal one, and the plan follows the nominal one as long as
+    it can and brakes late (a committed plan that brakes early makes every neighbour's
+    half brake early too). Solved by DAQP on all rows at once (30 variables and a few
+    hundred rows at the paper's shape: a fraction of a millisecond); a QP with soft rows
+    (relaxed rows, see the module docstring) goes to a :class:`QpWorkspace`, whose exact
+    penalty DAQP's own soft rows do not have.
+
+    Args:
+        flock: Model, limits and radii.
+        r_sep_m: Separation to keep between committed plans (r_n, or more).
+        backend: QP backend of the workspace for QPs with soft rows.
+    """
+
+    def __init__(self, flock: FlockParams, r_sep_m: float, backend: Backend = "daqp") -> None:
+        self._flock = flock
+        self._model = DoubleIntegrator(flock.dim, flock.sample_time_s)
+        self._r_sep = float(r_sep_m)
+        self._workspace = flock_workspace(backend, flock.r_sep_m)
+
+    @cached_property
+    def _maps(
+        self,
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(Φ, Γ), and both split into position and velocity rows per step:
+        Γ_q, Γ_p (H, m, H m) and Φ_q, Φ_p (H, m, 2m)."""
+        h, m = self._flock.horizon, self._flock.dim
+        phi, gamma = self._model.prediction(h)
+        g3 = gamma.reshape(h, 2 * m, h * m)
+        p3 = phi.reshape(h, 2 * m, 2 * m)
+        return phi, gamma, g3[:, :m].copy(), g3[:, m:].copy(), p3[:, :m].copy(), p3[:, m:].copy()
+
+    def states(self, x0: FloatArray, inputs: FloatArray) -> FloatArray:
+        """(H, 2m) states of (3) from ``x0`` under ``inputs`` (H, m)."""
+        phi, gamma = self._maps[:2]
+        return (phi @ x0 + gamma @ np.ravel(inputs)).reshape(self._flock.horizon, -1)
+
+    @cached_property
+    def _fixed(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, np.ndarray]:
+        """(weights, polygon rows, polygon bounds without x0's part, speed rows' x0 map,
+        kinds)."""
+        f, h, m = self._flock, self._flock.horizon, self._flock.dim
+        weights = np.repeat(LATER_INPUT_DECAY ** np.arange(h), m)
+        weights[:m] = FIRST_INPUT_WEIGHT
+        poly = inscribed_polytope(m, f.polygon_sides)
+        k = poly.normals.shape[0]
+        gamma_p, phi_p = self._maps[3], self._maps[5]
+        # speeds p(1..H−1) inside v̄ (p(H) = 0 is an equality), inputs u(0..H−1) inside ū
+        speed_rows = np.einsum("km,tmv->tkv", poly.normals, gamma_p[: h - 1]).reshape(-1, h * m)
+        speed_x0 = np.einsum("km,tmx->tkx", poly.normals, phi_p[: h - 1]).reshape(-1, 2 * m)
+        input_rows = np.zeros((h * k, h * m))
+        for s in range(h):
+            input_rows[s * k : (s + 1) * k, s * m : (s + 1) * m] = poly.normals
+        upper = np.concatenate(
+            [
+                np.full(speed_rows.shape[0], poly.offset * f.max_speed_mps),
+                np.full(input_rows.shape[0], poly.offset * f.max_accel_mps2),
+            ]
+        )
+        kinds = np.concatenate(
+            [
+                np.full(speed_rows.shape[0], RowKind.VELOCITY, dtype=np.int8),
+                np.full(input_rows.shape[0], RowKind.INPUT, dtype=np.int8),
+            ]
+        )
+        return weights, np.vstack([speed_rows, input_rows]), upper, speed_x0, kinds
+
+    def build(
+        self,
+        x0: FloatArray,
+        nominal_inputs: FloatArray,
+        own: CommittedPlan,
+        others_m: FloatArray,
+        obstacle_position_m: FloatArray,
+        obstacle_radius_m: FloatArray,
+    ) -> tuple[QpMatrices, FloatArray]:
+        """The filter's QP (u(0) free) and the warm inputs (the shifted commitment).
+
+        The equality rows are the rest at the end, p(H) = 0. Rows the warm inputs miss
+        from ``x0`` (by more than solver tolerance) are relaxed to what they achieve,
+        with a soft row for the full distance (``QpMatrices.soft``).
+
+        Args:
+            x0: (2m,) measured state.
+            nominal_inputs: (H, m) what ADMM would apply, u(k..k+H−1).
+            own: The vehicle's commitment, seen from this step (announced as such).
+            others_m: (j, H, m) the announced positions of the vehicles in range.
+            obstacle_position_m: (n_o, H, m) obstacle positions at t = 1..H (17).
+            obstacle_radius_m: (n_o,) r_o of each.
+        """
+        h, m = self._flock.horizon, self._flock.dim
+        weights, poly_rows, poly_upper, speed_x0, poly_kinds = self._fixed
+        _, _, gamma_q, gamma_p, phi_q, phi_p = self._maps
+        hessian = np.diag(2.0 * weights)
+        g = -2.0 * weights * np.ravel(nominal_inputs)
+        a_eq = gamma_p[h - 1]  # rest at the end: p(H) = Φ_p x0 + Γ_p U = 0
+        b_eq = -(phi_p[h - 1] @ x0)
+        upper = poly_upper.copy()
+        upper[: speed_x0.shape[0]] -= speed_x0 @ x0
+        warm_inputs = np.asarray(own.inputs, dtype=float)
+        free_q = phi_q @ x0  # (H, m) input-free positions
+        warm_q = self.states(x0, warm_inputs)[:, :m]
+        mine = own.positions_m
+        # Half-spaces against the midpoints of the announced plans (r_n / 2 each side),
+        # then the obstacles (16) about the own announced plan (r_o).
+        n_mates = others_m.shape[0]
+        points = np.concatenate([0.5 * (mine[None] + others_m), obstacle_position_m])
+        if points.shape[0] == 0:
+            no = np.zeros(0, dtype=bool)
+            return QpMatrices(hessian, g, a_eq, b_eq, poly_rows, upper, poly_kinds, no), warm_inputs
+        radii = np.concatenate(
+            [np.full(n_mates, 0.5 * self._r_sep), np.asarray(obstacle_radius_m, dtype=float)]
+        )
+        eta = _unit(mine[None] - points, fallback=warm_q[None] - points)  # (G, H, m)
+        rows = -np.einsum("gtm,tmv->gtv", eta, gamma_q).reshape(-1, h * m)  # −ηᵀS_qΓ_t U <= …
+        const = np.einsum("gtm,gtm->gt", eta, free_q[None] - points)
+        achieved = np.einsum("gtm,gtm->gt", eta, warm_q[None] - points)
+        r = np.broadcast_to(radii[:, None], achieved.shape)
+        r_hard, short = _relaxed_bounds(r, achieved, np.ones(h, dtype=bool))
+        kind = np.repeat(
+            np.where(np.arange(points.shape[0]) < n_mates, RowKind.SEPARATION, RowKind.OBSTACLE),
+            h,
+        ).astype(np.int8)
+        flat_short = short.reshape(-1)
+        c = np.vstack([poly_rows, rows, rows[flat_short]])
+        c_upper = np.concatenate([upper, (const - r_hard).reshape(-1), (const - r)[short]])
+        kinds = np.concatenate([poly_kinds, kind, kind[flat_short]])
+        soft = np.zeros(c.shape[0], dtype=bool)
+        soft[poly_rows.shape[0] + rows.shape[0] :] = True
+        return QpMatrices(hessian, g, a_eq, b_eq, c, c_upper, kinds, soft), warm_inputs
+
+    def solve(
+        self,
+        k: int,
+        x0: FloatArray,
+        nominal_inputs: FloatArray,
+        own: CommittedPlan,
+        others_m: FloatArray,
+        obstacle_position_m: FloatArray,
+        obstacle_radius_m: FloatArray,
+    ) -> FilterResult:
+        """Commit to the plan nearest the nominal inputs that keeps this vehicle's halves.
+
+        Args: as :meth:`build`; ``k`` is the current step, ``own`` seen from it.
+        """
+        x0 = np.asarray(x0, dtype=float)
+        nominal = np.asarray(nominal_inputs, dtype=float)
+        qp, warm = self.build(x0, nominal, own, others_m, obstacle_position_m, obstacle_radius_m)
+        relaxed = bool(qp.soft.any())
+        start = time.perf_counter()
+        if relaxed:
+            sol = self._workspace.solve(qp, hint=warm.reshape(-1))
+            u = sol.u if sol.solved else None
+            changed = True
+        else:
+            u, changed = self._solve_direct(qp, nominal)
+        solve_ms = 1e3 * (time.perf_counter() - start)
+        n_mates = others_m.shape[0]
+        if u is None:
+            return FilterResult(own, True, True, relaxed, np.full(n_mates, -math.inf), solve_ms)
+        inputs = u.reshape(self._flock.horizon, self._flock.dim)
+        # The polygons hold to the solver's tolerance: bring a vertex that lies a hair
+        # outside ū back onto it (the plan is rolled out from the inputs applied).
+        norms = np.linalg.norm(inputs, axis=1)
+        over = norms > self._flock.max_accel_mps2
+        inputs[over] *= (self._flock.max_accel_mps2 / norms[over])[:, None]
+        states = self.states(x0, inputs)
+        plan = CommittedPlan(k, states, inputs)
+        slack = half_slack(states[0, : self._flock.dim], own, others_m, self._r_sep)
+        return FilterResult(plan, changed, False, relaxed, frozen_array(slack), solve_ms)
+
+    def _solve_direct(self, qp: QpMatrices, nominal: FloatArray) -> tuple[FloatArray | None, bool]:
+        """(inputs, whether u(0) moved) by DAQP on every row; (None, True) if infeasible."""
+        import daqp
+
+        ne = qp.a_eq.shape[0]
+        a = np.vstack([qp.a_eq, np.asarray(qp.c)])
+        upper = np.concatenate([qp.b_eq, qp.c_upper])
+        lower = np.full(upper.size, -_INFINITY)
+        lower[:ne] = qp.b_eq
+        sense = np.zeros(upper.size, dtype=np.int32)
+        sense[:ne] = _DAQP_EQUALITY
+        x, _, flag, _ = daqp.solve(qp.h, qp.g, a, upper, lower, sense, primal_tol=_PRIMAL_TOL)
+        if flag != 1:
+            return None, True
+        u = np.asarray(x, dtype=float)
+        m = self._flock.dim
+        return u, float(np.linalg.norm(u[:m] - nominal[0])) > UNCHANGED_TOLERANCE_MPS2
+
+
+def half_slack(
+    first_position_m: FloatArray, own: CommittedPlan, others_m: FloatArray, r_sep_m: float
+) -> FloatArray:
+    """(j,) how much farther than r/2 from each pair's midpoint ``first_position_m`` is, along
+    the pair's η at t = 1 (the announced plans ``own`` and ``others_m`` (j, H, m) define both).
+    """
+    if others_m.shape[0] == 0:
+        return np.zeros(0)
+    mine = own.positions_m[0]
+    mids = 0.5 * (mine + others_m[:, 0])
+    eta = _unit(mine[None] - others_m[:, 0], fallback=first_position_m[None] - mids)
+    return np.einsum("jm,jm->j", eta, first_position_m[None] - mids) - 0.5 * r_sep_m
+
+
+def separation_bound(half_slacks: Sequence[Sequence[tuple[int, float]]], r_sep_m: float) -> float:
+    """min over pairs (i, j) that both report of r + s_ij + s_ji: the distance the safety
+    filter guarantees at the executed step (inf without such pairs).
+
+    Args:
+        half_slacks: Per vehicle i, (j, s_ij) for each vehicle j in its range.
+        r_sep_m: The separation the halves keep (r_n).
+    """
+    slack = {(i, j): s for i, pairs in enumerate(half_slacks) for j, s in pairs}
+    bound = math.inf
+    for (i, j), s in slack.items():
+        other = slack.get((j, i))
+        if i < j and other is not None:
+            bound = min(bound, r_sep_m + s + other)
+    return bound
+
+
+def _unit(diff: np.ndarray, *, fallback: np.ndarray) -> np.ndarray:
+    """Unit vectors of ``diff`` along the last axis; (near) zero ones from ``fallback``,
+    else the x axis."""
+    norm = np.linalg.norm(diff, axis=-1, keepdims=True)
+    fb = np.broadcast_to(fallback, diff.shape)
+    fb_norm = np.linalg.norm(fb, axis=-1, keepdims=True)
+    axis = np.zeros(diff.shape)
+    axis[..., 0] = 1.0
+    fb_unit = np.where(fb_norm > 1e-9, fb / np.maximum(fb_norm, 1e-300), axis)
+    return np.where(norm > 1e-9, diff / np.maximum(norm, 1e-300), fb_unit)
+
+
+def in_range(
+    position_m: FloatArray, range_m: float, members: Sequence[int] | None = None
+) -> list[list[int]]:
+    """Per vehicle, the others within ``range_m`` (sorted), among ``members`` if given."""
+    pos = np.asarray(position_m, dtype=float)
+    idx = np.arange(pos.shape[0]) if members is None else np.asarray(members)
+    d = np.linalg.norm(pos[:, None, :] - pos[None, idx, :], axis=2)
+    out = []
+    for i in range(pos.shape[0]):
+        near = [int(j) for j, dist in zip(idx, d[i], strict=True) if j != i and dist < range_m]
+        out.append(sorted(near))
+    return out
+
+
+__all__ = [
+    "CommittedPlan",
+    "FilterResult",
+    "SafetyFilter",
+    "braking_plan",
+    "half_slack",
+    "in_range",
+    "rollout",
+    "safety_range_m",
+    "separation_bound",
+]
