@@ -96,6 +96,34 @@ SIGNING_EPOCH_UNIX_S = 1420070400
 COMMAND_CACHE_S = 10.0
 """How long a command result is kept to answer retries of it."""
 SIGNING_NOTICE = "Rejected unsigned or badly signed MAVLink"
+AUTOPILOTS = ("ardupilot", "px4")
+
+# PX4 behaviour, measured on PX4 v1.16.2 SITL (SIH), docs/autopilots.md ("px4-modes").
+PX4_OFFBOARD_LOSS_S = 1.0
+"""COM_OF_LOSS_T's default: in OFFBOARD without a setpoint for this long, PX4 fails safe
+(measured: "Failsafe activated" 1.05 s after the last setpoint)."""
+PX4_TAKEOFF_SPOOLUP_S = 3.0
+"""From MAV_CMD_NAV_TAKEOFF to the start of the climb (measured 2.9-3.2 s)."""
+PX4_TAKEOFF_CLIMB_RATE_MPS = 0.8
+"""The AUTO.TAKEOFF climb (measured 0.8 m/s over its straight part)."""
+PX4_TAKEOFF_ACCEPT_M = 0.6
+"""AUTO.TAKEOFF gives way to AUTO.LOITER this far below the target (measured 0.37-0.69 m
+for 3 m); LOITER climbs the rest."""
+PX4_TAKEOFF_DEFAULT_M = 2.5
+"""MIS_TAKEOFF_ALT: the height of a takeoff without an altitude (param7 NaN)."""
+PX4_LAND_DESCENT_RATE_MPS = 0.7
+"""MPC_LAND_SPEED; the OFFBOARD-loss descent measured 0.6-0.7 m/s."""
+PX4_DISARM_LAND_S = 2.0
+"""COM_DISARM_LAND: "Landing detected", then "Disarmed by landing" this much later
+(measured 2.0 s)."""
+PX4_DISARM_PREFLIGHT_S = 10.0
+"""COM_DISARM_PRFLT: armed on the ground without a takeoff for this long disarms."""
+PX4_EST_BOOTING = 0x00A4
+"""ESTIMATOR_STATUS flags before the estimator has a position (measured 0x00a4, 0x00e5)."""
+PX4_EST_AT_REST = 0x03FF
+"""Healthy on the ground: EKF2 sets const_pos_mode (128) whenever the vehicle is at rest."""
+PX4_EST_FLYING = 0x037F
+"""Healthy, not at rest (measured 0x037f; 0x033f at times, without pos_vert_agl)."""
 SIGNING_TIMESTAMP_ADVANCE = 60 * 100_000
 """ArduPilot starts signing a minute past a new key's initial timestamp (10 µs units)."""
 
@@ -128,8 +156,9 @@ _SENSORS_NEED_POSITION = (
     | mavlink2.MAV_SYS_STATUS_AHRS
     | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
 )
-_EKF_FLAGS_BOOTING = (
+_EKF_FLAGS_BOOTING = (  # 0x00a7, as ArduCopter 4.7 SITL reports until its EKF uses GPS
     mavlink2.EKF_ATTITUDE
+    | mavlink2.EKF_VELOCITY_HORIZ
     | mavlink2.EKF_VELOCITY_VERT
     | mavlink2.EKF_POS_VERT_ABS
     | mavlink2.EKF_CONST_POS_MODE
@@ -163,12 +192,16 @@ MSG_AUTOPILOT_VERSION = mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 MSG_EKF_STATUS_REPORT = mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT
 MSG_HOME_POSITION = mavlink2.MAVLINK_MSG_ID_HOME_POSITION
 MSG_EXTENDED_SYS_STATE = mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+MSG_ESTIMATOR_STATUS = mavlink2.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+MSG_GPS_RAW_INT = mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT
 
 DEFAULT_STREAM_RATES_HZ: dict[int, float] = {
     MSG_HEARTBEAT: 1.0,
     MSG_SYS_STATUS: 1.0,
     MSG_BATTERY_STATUS: 1.0,
     MSG_EKF_STATUS_REPORT: 1.0,
+    MSG_ESTIMATOR_STATUS: 1.0,
+    MSG_GPS_RAW_INT: 1.0,
     MSG_EXTENDED_SYS_STATE: 1.0,
     MSG_LOCAL_POSITION_NED: 20.0,
     MSG_ATTITUDE: 4.0,
@@ -178,15 +211,44 @@ DEFAULT_STREAM_RATES_HZ: dict[int, float] = {
 }
 """Messages a client may set the rate of (MAV_CMD_SET_MESSAGE_INTERVAL), at their
 default rates; 0 means off by default. Rates above the physics rate are capped at one
-message per step."""
+message per step. The estimator report is the personality's own: EKF_STATUS_REPORT from
+ArduPilot, ESTIMATOR_STATUS from PX4; a request for the other one is refused."""
 
 
 class SimVehicleError(GroundStationError):
     """The simulated vehicles cannot do what they were asked (fleet not running, ...)."""
 
 
+class Px4Mode(enum.Enum):
+    """The PX4 modes this simulator knows, as (main mode, sub mode)."""
+
+    POSCTL = (3, 0)
+    OFFBOARD = (6, 0)
+    TAKEOFF = (4, 2)
+    LOITER = (4, 3)
+    LAND = (4, 6)
+
+    @property
+    def custom_mode(self) -> int:
+        """``HEARTBEAT.custom_mode``: main mode in bits 16-23, sub mode in bits 24-31."""
+        main, sub = self.value
+        return (main << 16) | (sub << 24)
+
+    @property
+    def label(self) -> str:
+        """PX4's own name (``"AUTO.LOITER"``, ``"OFFBOARD"``)."""
+        return {
+            Px4Mode.POSCTL: "POSCTL",
+            Px4Mode.OFFBOARD: "OFFBOARD",
+            Px4Mode.TAKEOFF: "AUTO.TAKEOFF",
+            Px4Mode.LOITER: "AUTO.LOITER",
+            Px4Mode.LAND: "AUTO.LAND",
+        }[self]
+
+
 class CopterMode(enum.IntEnum):
-    """The ArduCopter modes (``custom_mode``) this simulator knows."""
+    """The ArduCopter modes (``custom_mode``) this simulator knows; a PX4 personality
+    flies each of its modes with the behaviour of one of them (:data:`PX4_BEHAVIOUR`)."""
 
     STABILIZE = 0
     GUIDED = 4
@@ -196,6 +258,17 @@ class CopterMode(enum.IntEnum):
 
 
 _MODES_NEEDING_POSITION = frozenset({CopterMode.GUIDED, CopterMode.LOITER, CopterMode.BRAKE})
+
+PX4_BEHAVIOUR: dict[Px4Mode, CopterMode] = {
+    Px4Mode.OFFBOARD: CopterMode.GUIDED,  # follows the setpoints
+    Px4Mode.TAKEOFF: CopterMode.LOITER,  # the takeoff climb; setpoints ignored
+    Px4Mode.LOITER: CopterMode.LOITER,
+    Px4Mode.LAND: CopterMode.LAND,
+    # POSCTL without a pilot (no RC): PX4's flight task cannot run and falls back to a
+    # descent (measured: "Matching flight task was not able to run", 0.6-0.7 m/s down).
+    Px4Mode.POSCTL: CopterMode.LAND,
+}
+"""How a PX4 personality flies each PX4 mode."""
 _ARMABLE_MODES = frozenset({CopterMode.STABILIZE, CopterMode.GUIDED, CopterMode.LOITER})
 
 
@@ -346,6 +419,13 @@ class VehicleConfig:
         origin_lat_deg: Latitude of the local frame's origin, degrees.
         origin_lon_deg: Longitude of the local frame's origin, degrees.
         origin_alt_m: Altitude (AMSL) of the ground, metres.
+        autopilot: The personality: ``"ardupilot"`` (ArduCopter) or ``"px4"`` (PX4's
+            modes, estimator report, takeoff, OFFBOARD rules and failsafes; see
+            :class:`SimVehicle`).
+        altitude_error_m: How far the estimator's altitude reads above the truth (m):
+            LOCAL_POSITION_NED's z and the home set from it are off by this, as a real
+            barometer-based estimate drifts (PX4 SITL measured its home 0.75 m below to
+            0.4 m above its EKF origin); |error| <= 5 m.
 
     Raises:
         ConfigError: On an impossible value (path ``"<arguments>"``, key ``vehicle.*``).
@@ -362,6 +442,8 @@ class VehicleConfig:
     origin_lat_deg: float = DEFAULT_ORIGIN_LAT_DEG
     origin_lon_deg: float = DEFAULT_ORIGIN_LON_DEG
     origin_alt_m: float = DEFAULT_ORIGIN_ALT_M
+    autopilot: str = "ardupilot"
+    altitude_error_m: float = 0.0
 
     def __post_init__(self) -> None:
         for key, value, low, high in (
@@ -398,6 +480,18 @@ class VehicleConfig:
             raise ConfigError(ARGUMENTS_SOURCE, "vehicle.origin_lon_deg", "must be in [-180, 180]")
         if not _finite(self.origin_alt_m):
             raise ConfigError(ARGUMENTS_SOURCE, "vehicle.origin_alt_m", "must be finite")
+        if self.autopilot not in AUTOPILOTS:
+            raise ConfigError(
+                ARGUMENTS_SOURCE, "vehicle.autopilot", f"must be one of {', '.join(AUTOPILOTS)}"
+            )
+        if (
+            isinstance(self.altitude_error_m, bool)
+            or not isinstance(self.altitude_error_m, int | float)
+            or not (_finite(self.altitude_error_m) and abs(self.altitude_error_m) <= 5.0)
+        ):
+            raise ConfigError(
+                ARGUMENTS_SOURCE, "vehicle.altitude_error_m", "must be a number in [-5, 5] m"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -456,7 +550,8 @@ class VehicleState:
         position_ned_m: (north, east, down) position, m.
         velocity_ned_mps: (north, east, down) velocity, m/s.
         accel_ned_mps2: Acceleration applied in the last step, m/s².
-        mode: Current flight mode.
+        mode: Current flight mode (for a PX4 personality: the behaviour it flies,
+            :data:`PX4_BEHAVIOUR`).
         armed: Whether the motors are armed.
         landed: Whether the vehicle is on the ground.
         ready: Whether the estimator has a position.
@@ -467,6 +562,8 @@ class VehicleState:
         pose_stream_enabled: Whether LOCAL_POSITION_NED is being sent.
         push_ned_mps2: Constant disturbance acceleration, m/s².
         counts: Counters since boot.
+        mode_name: The autopilot's own name of its mode (``"GUIDED"``, ``"AUTO.LOITER"``).
+        autopilot: The personality (``"ardupilot"`` or ``"px4"``).
     """
 
     sysid: int
@@ -485,6 +582,8 @@ class VehicleState:
     pose_stream_enabled: bool
     push_ned_mps2: tuple[float, float, float]
     counts: VehicleCounts
+    mode_name: str = ""
+    autopilot: str = "ardupilot"
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready form (the mode by name)."""
@@ -605,6 +704,18 @@ class SimVehicle:
         self._landed = True
         self._armed = False
         self._mode = CopterMode.STABILIZE
+        self._px4 = config.autopilot == "px4"
+        # A PX4 personality's own mode (self._mode is the behaviour it flies); PX4 boots
+        # in AUTO.LOITER (measured, disarmed on the ground).
+        self._px4_mode: Px4Mode | None = None
+        if self._px4:
+            self._px4_mode = Px4Mode.LOITER
+            self._mode = PX4_BEHAVIOUR[Px4Mode.LOITER]
+        self._last_setpoint_s = -math.inf  # any valid SET_POSITION_TARGET_LOCAL_NED
+        self._takeoff_climb_at: float | None = None  # PX4: when the takeoff climb starts
+        self._landed_disarm_at: float | None = None  # PX4: "Disarmed by landing" due
+        self._home_ned = np.array(config.start_position_ned_m, dtype=np.float64)
+        self._home_ned[2] -= config.altitude_error_m  # the estimate's view of the ground
         self._revert: tuple[float, CopterMode, CopterMode] | None = None  # (at, to, failed)
         self._was_ready = self.ready
         self._takeoff_altitude_m = 0.0
@@ -615,7 +726,7 @@ class SimVehicle:
         self._battery_fraction = 1.0
         self._pose_stream = True
         # The parameter table and its PARAM_VALUE encoding follow the personality.
-        self._param_autopilot = "ardupilot"
+        self._param_autopilot = config.autopilot
         self._param_table = PARAMETER_TABLES[self._param_autopilot]
         self._param_index = {name: i for i, (name, _, _) in enumerate(self._param_table)}
         self._params: dict[str, float] = {name: value for name, value, _ in self._param_table}
@@ -677,7 +788,12 @@ class SimVehicle:
             pose_stream_enabled=self._pose_stream,
             push_ned_mps2=_tuple3(self._push),
             counts=VehicleCounts(**self._counts),
+            mode_name=self._mode_name(),
+            autopilot=self._config.autopilot,
         )
+
+    def _mode_name(self) -> str:
+        return self._mode.name if self._px4_mode is None else self._px4_mode.label
 
     # ------------------------------------------------------------------ faults
 
@@ -698,6 +814,36 @@ class SimVehicle:
         if not (math.isfinite(value) and 0.0 <= value <= 1.0):
             raise ConfigError(ARGUMENTS_SOURCE, "battery", f"must be in [0, 1], got {fraction!r}")
         self._battery_fraction = value
+
+    def switch_mode(self, name: str) -> None:
+        """Switch the mode from outside the link, as a pilot's RC switch or another
+        ground station does: no command, no ACK, the next HEARTBEAT shows it.
+
+        Args:
+            name: The autopilot's name of the mode: an ArduCopter mode of
+                :class:`CopterMode` (``"LOITER"``, ``"BRAKE"``, ...), or for a PX4
+                personality ``"AUTO.LOITER"``, ``"AUTO.LAND"``, ``"OFFBOARD"``,
+                ``"POSCTL"``.
+
+        Raises:
+            ConfigError: For a mode this personality does not have.
+        """
+        if self._px4:
+            modes = {m.label: m for m in Px4Mode if m is not Px4Mode.TAKEOFF}
+            if name not in modes:
+                raise ConfigError(
+                    ARGUMENTS_SOURCE, "mode", f"PX4 modes are {', '.join(modes)}, got {name!r}"
+                )
+            self._enter_px4_mode(modes[name])
+            return
+        try:
+            mode = CopterMode[name]
+        except KeyError as e:
+            known = ", ".join(m.name for m in CopterMode)
+            raise ConfigError(
+                ARGUMENTS_SOURCE, "mode", f"ArduCopter modes are {known}, got {name!r}"
+            ) from e
+        self._enter_mode(mode)
 
     def set_push(self, accel_ned_mps2: Sequence[float]) -> None:
         """Set a constant disturbance acceleration added after the controller.
@@ -855,6 +1001,26 @@ class SimVehicle:
         ):
             self._statustext(mavlink2.MAV_SEVERITY_INFO, "Disarming: landed (auto disarm)")
             self._set_armed(False)
+        if self._px4:
+            self._update_px4_timers()
+
+    def _update_px4_timers(self) -> None:
+        """PX4's own timers: disarm after landing, and the OFFBOARD loss failsafe."""
+        if self._landed_disarm_at is not None and self._time_s >= self._landed_disarm_at:
+            self._landed_disarm_at = None
+            if self._armed and self._phase is _Phase.GROUND:
+                self._statustext(mavlink2.MAV_SEVERITY_INFO, "Disarmed by landing")
+                self._set_armed(False)
+        loss_s = self._params.get("COM_OF_LOSS_T", PX4_OFFBOARD_LOSS_S)
+        if (
+            self._px4_mode is Px4Mode.OFFBOARD
+            and self._armed
+            and self._phase is _Phase.FLYING
+            and self._time_s - self._last_setpoint_s > loss_s
+        ):
+            # COM_OBL_RC_ACT 0 (position mode) without RC: POSCTL, which descends.
+            self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, "Failsafe activated")
+            self._enter_px4_mode(Px4Mode.POSCTL)
 
     # ---------------------------------------------------------------- physics
 
@@ -880,9 +1046,14 @@ class SimVehicle:
         if self._phase is _Phase.TAKEOFF:
             if self._landed and height > AIRBORNE_HEIGHT_M:
                 self._landed = False
-            if height >= self._takeoff_altitude_m - TAKEOFF_TOLERANCE_M:
+                if self._px4:
+                    self._statustext(mavlink2.MAV_SEVERITY_INFO, "Takeoff detected")
+            accept_m = PX4_TAKEOFF_ACCEPT_M if self._px4 else TAKEOFF_TOLERANCE_M
+            if height >= self._takeoff_altitude_m - accept_m:
                 self._phase = _Phase.FLYING
                 self._landed = False
+                if self._px4:  # AUTO.TAKEOFF is done: AUTO.LOITER climbs the rest
+                    self._enter_px4_mode(Px4Mode.LOITER)
                 self._hold_d = -self._takeoff_altitude_m
         if self._position[2] >= 0.0 and self._phase is not _Phase.TAKEOFF:
             self._touch_down()
@@ -901,11 +1072,14 @@ class SimVehicle:
         self._hold_d = None
         if was_falling or not self._armed:
             return
-        if self._mode is CopterMode.LAND:
+        if self._px4:  # PX4's land detector, in whatever mode it came down
+            self._statustext(mavlink2.MAV_SEVERITY_INFO, "Landing detected")
+            self._landed_disarm_at = self._time_s + PX4_DISARM_LAND_S
+        elif self._mode is CopterMode.LAND:
             self._statustext(mavlink2.MAV_SEVERITY_INFO, "Land complete: disarming")
             self._set_armed(False)
         else:
-            self._auto_disarm_at = self._time_s + self._params["DISARM_DELAY"]
+            self._auto_disarm_at = self._time_s + self._disarm_delay_s()
 
     def _control(self) -> np.ndarray:
         """The commanded acceleration (NED, m/s²), saturated, before the push."""
@@ -914,15 +1088,17 @@ class SimVehicle:
             a_h = self._hold_horizontal()
             # Climb at the takeoff rate, slowing down so as to stop at the altitude.
             remaining_m = max(0.0, self._takeoff_altitude_m + float(self._position[2]))
-            climb_mps = min(
-                TAKEOFF_CLIMB_RATE_MPS, math.sqrt(2.0 * TAKEOFF_DECEL_MPS2 * remaining_m)
-            )
+            rate = PX4_TAKEOFF_CLIMB_RATE_MPS if self._px4 else TAKEOFF_CLIMB_RATE_MPS
+            climb_mps = min(rate, math.sqrt(2.0 * TAKEOFF_DECEL_MPS2 * remaining_m))
+            if self._takeoff_climb_at is not None and self._time_s < self._takeoff_climb_at:
+                climb_mps = 0.0  # PX4 spools up first
             a_z = VELOCITY_GAIN_PER_S * (-climb_mps - self._velocity[2])
         elif self._mode is CopterMode.LAND:
             # Like ArduCopter's LAND: the loiter controller holds the horizontal
             # position (against wind, a push) while it descends.
             a_h = self._hold_horizontal()
-            a_z = VELOCITY_GAIN_PER_S * (LAND_DESCENT_RATE_MPS - self._velocity[2])
+            rate = PX4_LAND_DESCENT_RATE_MPS if self._px4 else LAND_DESCENT_RATE_MPS
+            a_z = VELOCITY_GAIN_PER_S * (rate - self._velocity[2])
         elif self._mode is CopterMode.GUIDED and self._active_target() is not None:
             a_h, a_z = self._track_target()
         elif self._mode is CopterMode.STABILIZE:
@@ -940,7 +1116,7 @@ class SimVehicle:
         target = self._target
         if target is None:
             return None
-        if self._time_s - target.time_s <= self._params["GUID_TIMEOUT"]:
+        if self._time_s - target.time_s <= self._target_timeout_s():
             return target
         # GUID_TIMEOUT: velocity and acceleration targets become zero. A position
         # target stays; anything else brakes to a hover.
@@ -995,6 +1171,15 @@ class SimVehicle:
         vz_cmd = min(max(vz_cmd, -MAX_CLIMB_RATE_MPS), MAX_DESCENT_RATE_MPS)
         return VELOCITY_GAIN_PER_S * (vz_cmd - vz)
 
+    def _target_timeout_s(self) -> float:
+        """ArduCopter's GUID_TIMEOUT; PX4 keeps an OFFBOARD setpoint until its loss
+        failsafe (COM_OF_LOSS_T) takes the vehicle out of OFFBOARD."""
+        return math.inf if self._px4 else self._params["GUID_TIMEOUT"]
+
+    def _disarm_delay_s(self) -> float:
+        """Armed on the ground without a takeoff for this long disarms."""
+        return PX4_DISARM_PREFLIGHT_S if self._px4 else self._params["DISARM_DELAY"]
+
     def _battery_voltage_v(self) -> float:
         return BATTERY_EMPTY_V + (BATTERY_FULL_V - BATTERY_EMPTY_V) * self._battery_fraction
 
@@ -1039,7 +1224,10 @@ class SimVehicle:
         if armed == self._armed:
             return
         self._armed = armed
-        self._auto_disarm_at = self._time_s + self._params["DISARM_DELAY"] if armed else None
+        self._auto_disarm_at = self._time_s + self._disarm_delay_s() if armed else None
+        self._landed_disarm_at = None
+        if armed and self._px4:  # PX4 sets its home again at arming, from its estimate
+            self._home_ned = self._estimated_position()
         if not armed and self._phase is not _Phase.GROUND:
             self._phase = _Phase.FALLING
             self._target = None
@@ -1159,6 +1347,10 @@ class SimVehicle:
         )
 
     def _execute(self, command: int, p: tuple[float, ...]) -> int:
+        if self._px4:
+            result = self._execute_px4(command, p)
+            if result is not None:
+                return result
         if command == mavlink2.MAV_CMD_DO_SET_MODE:
             if (
                 not _finite(p[0], p[1])
@@ -1199,11 +1391,134 @@ class SimVehicle:
             return mavlink2.MAV_RESULT_ACCEPTED
         return mavlink2.MAV_RESULT_UNSUPPORTED
 
+    # ---------------------------------------------------------------- PX4
+
+    def _execute_px4(self, command: int, p: tuple[float, ...]) -> int | None:
+        """The commands a PX4 personality handles its own way (None: as ArduCopter)."""
+        if command == mavlink2.MAV_CMD_DO_SET_MODE:
+            if (
+                not _finite(p[0], p[1])
+                or not int(p[0]) & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                or p[1] != int(p[1])
+            ):
+                return mavlink2.MAV_RESULT_DENIED
+            sub = int(p[2]) if _finite(p[2]) and p[2] == int(p[2]) else 0
+            return self._px4_request_mode(int(p[1]), sub)
+        if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM and p[0] == 1.0:
+            return self._px4_arm()
+        if command == mavlink2.MAV_CMD_NAV_TAKEOFF:
+            return self._px4_takeoff(p[6])
+        if command == mavlink2.MAV_CMD_NAV_LAND:
+            return self._px4_request_mode(*Px4Mode.LAND.value)
+        return None
+
+    def _offboard_available(self) -> bool:
+        """PX4 v1.16 offers OFFBOARD while a setpoint came within COM_OF_LOSS_T
+        (measured: one setpoint 50 ms before the request was enough in flight)."""
+        loss_s = self._params.get("COM_OF_LOSS_T", PX4_OFFBOARD_LOSS_S)
+        return self._time_s - self._last_setpoint_s <= loss_s
+
+    def _px4_request_mode(self, main: int, sub: int) -> int:
+        try:
+            mode = Px4Mode((main, sub if main == 4 else 0))
+        except ValueError:
+            self._statustext(mavlink2.MAV_SEVERITY_WARNING, f"Unsupported mode {main}.{sub}")
+            return mavlink2.MAV_RESULT_FAILED
+        if mode is Px4Mode.TAKEOFF:
+            return self._px4_takeoff(math.nan)
+        if mode is self._px4_mode:
+            return mavlink2.MAV_RESULT_ACCEPTED
+        # Disarmed, PX4 takes any mode as the user's intent (measured: OFFBOARD without a
+        # single setpoint); armed, a mode it cannot fly now is refused.
+        if self._armed and (
+            (mode is Px4Mode.OFFBOARD and not self._offboard_available())
+            or (mode is not Px4Mode.LAND and not self.ready)
+        ):
+            self._statustext(
+                mavlink2.MAV_SEVERITY_CRITICAL,
+                f"Switching to {mode.label.title()} is currently not available",
+            )
+            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+        self._enter_px4_mode(mode)
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _enter_px4_mode(self, mode: Px4Mode) -> None:
+        changed = mode is not self._px4_mode
+        self._revert = None
+        self._px4_mode = mode
+        self._mode = PX4_BEHAVIOUR[mode]
+        self._target = None
+        self._hold_ne = None
+        self._hold_d = None
+        if self._phase is _Phase.TAKEOFF and mode is not Px4Mode.TAKEOFF:
+            self._takeoff_climb_at = None  # another mode ends the takeoff where it is
+            self._phase = _Phase.FLYING if not self._landed else _Phase.GROUND
+            if self._phase is _Phase.GROUND:
+                self._position[2] = 0.0
+                self._velocity = np.zeros(3)
+        if changed:
+            self._send(self._build(MSG_HEARTBEAT))
+
+    def _px4_arm(self) -> int:
+        if self._armed:
+            return mavlink2.MAV_RESULT_ACCEPTED
+        # Measured: arming in OFFBOARD without setpoints is refused with this text.
+        if not self.ready or (
+            self._px4_mode is Px4Mode.OFFBOARD and not self._offboard_available()
+        ):
+            self._statustext(
+                mavlink2.MAV_SEVERITY_CRITICAL,
+                "Arming denied: Resolve system health failures first",
+            )
+            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+        if self._phase is not _Phase.GROUND:
+            self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, "Arming denied: not landed")
+            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+        self._set_armed(True)
+        self._statustext(mavlink2.MAV_SEVERITY_INFO, "Armed by external command")
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _px4_takeoff(self, altitude_amsl_m: float) -> int:
+        """MAV_CMD_NAV_TAKEOFF with param7 above mean sea level (NaN: MIS_TAKEOFF_ALT
+        above home): AUTO.TAKEOFF, which spools up, climbs, and gives way to
+        AUTO.LOITER :data:`PX4_TAKEOFF_ACCEPT_M` below the target."""
+        if math.isnan(altitude_amsl_m):
+            height = PX4_TAKEOFF_DEFAULT_M
+        else:
+            height = altitude_amsl_m - self._home_altitude_amsl_m()
+        if not math.isfinite(height) or height <= 0.0:
+            self._statustext(mavlink2.MAV_SEVERITY_WARNING, "Takeoff denied: altitude below home")
+            return mavlink2.MAV_RESULT_DENIED
+        reason = None
+        if not self._armed:
+            reason = "Takeoff denied: disarmed"
+        elif self._phase is not _Phase.GROUND:
+            reason = "Takeoff denied: already flying"
+        if reason is not None:
+            self._statustext(mavlink2.MAV_SEVERITY_WARNING, reason)
+            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+        self._enter_px4_mode(Px4Mode.TAKEOFF)
+        self._phase = _Phase.TAKEOFF
+        self._takeoff_altitude_m = height
+        self._takeoff_climb_at = self._time_s + PX4_TAKEOFF_SPOOLUP_S
+        self._auto_disarm_at = None
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _home_altitude_amsl_m(self) -> float:
+        """Altitude (AMSL) of the home the autopilot set (from its estimate)."""
+        return self._config.origin_alt_m - float(self._home_ned[2])
+
+    def _estimated_position(self) -> np.ndarray:
+        """The estimator's position (NED): the truth with the altitude error."""
+        p = self._position.copy()
+        p[2] -= self._config.altitude_error_m
+        return p
+
     def _cmd_message_interval(self, msg_id_f: float, interval_us: float) -> int:
         if not _finite(msg_id_f, interval_us) or msg_id_f != int(msg_id_f):
             return mavlink2.MAV_RESULT_DENIED
         msg_id = int(msg_id_f)
-        if msg_id not in DEFAULT_STREAM_RATES_HZ:
+        if msg_id not in DEFAULT_STREAM_RATES_HZ or msg_id == self._foreign_estimator_report():
             return mavlink2.MAV_RESULT_FAILED
         if interval_us == -1.0:
             self._intervals_s[msg_id] = None
@@ -1215,6 +1530,10 @@ class SimVehicle:
         else:
             return mavlink2.MAV_RESULT_DENIED
         return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _foreign_estimator_report(self) -> int:
+        """The estimator report of the other autopilot (this one never sends it)."""
+        return MSG_EKF_STATUS_REPORT if self._px4 else MSG_ESTIMATOR_STATUS
 
     def _restore_default_interval(self, msg_id: int) -> None:
         """Restore the default rate of ``msg_id``."""
@@ -1242,6 +1561,9 @@ class SimVehicle:
             return
         if not msg.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             result = mavlink2.MAV_RESULT_DENIED
+        elif self._px4:
+            custom = int(msg.custom_mode)
+            result = self._px4_request_mode((custom >> 16) & 0xFF, (custom >> 24) & 0xFF)
         else:
             result = self._request_mode(int(msg.custom_mode))
         self._send(
@@ -1284,6 +1606,7 @@ class SimVehicle:
         if not all(np.all(np.isfinite(v)) for v in used) or not _finite(*yaw_used):
             self._counts["nonfinite_dropped"] += 1
             return
+        self._last_setpoint_s = self._time_s  # PX4 offers OFFBOARD on this, in any mode
         if self._mode is not CopterMode.GUIDED:
             self._counts["setpoints_ignored_mode"] += 1
             return
@@ -1459,11 +1782,15 @@ class SimVehicle:
             base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
                 mavlink2.MAV_MODE_FLAG_SAFETY_ARMED if self._armed else 0
             )
+            if self._px4_mode is not None:
+                autopilot, custom_mode = mavlink2.MAV_AUTOPILOT_PX4, self._px4_mode.custom_mode
+            else:
+                autopilot, custom_mode = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, int(self._mode)
             return mav.heartbeat_encode(
                 mavlink2.MAV_TYPE_QUADROTOR,
-                mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                autopilot,
                 base_mode,
-                int(self._mode),
+                custom_mode,
                 self._system_status(),
             )
         if msg_id == MSG_SYS_STATUS:
@@ -1498,7 +1825,37 @@ class SimVehicle:
                 -1,
                 round(self._battery_fraction * 100.0),
             )
+        if msg_id == MSG_ESTIMATOR_STATUS:
+            if not self._px4:
+                return None  # ArduPilot reports EKF_STATUS_REPORT
+            if not self.ready:
+                flags = PX4_EST_BOOTING
+            elif self._landed and self._phase is _Phase.GROUND:
+                flags = PX4_EST_AT_REST
+            else:
+                flags = PX4_EST_FLYING
+            ratio = 0.1 if self.ready else 1.0
+            return mav.estimator_status_encode(
+                int(self._time_s * 1e6), flags, ratio, ratio, ratio, ratio, 0.0, 0.0, 0.5, 0.8
+            )
+        if msg_id == MSG_GPS_RAW_INT:
+            lat, lon = self._lat_lon_e7(p[0], p[1])
+            fix, sats = (3, 12) if self.ready else (1, 3)
+            return mav.gps_raw_int_encode(
+                int(self._time_s * 1e6),
+                fix,
+                lat,
+                lon,
+                round((self._config.origin_alt_m - p[2]) * 1000.0),
+                80 if self.ready else 9999,
+                120 if self.ready else 9999,
+                round(float(np.linalg.norm(v[:2])) * 100.0),
+                65535,
+                sats,
+            )
         if msg_id == MSG_EKF_STATUS_REPORT:
+            if self._px4:
+                return None  # PX4 reports ESTIMATOR_STATUS
             variance = 0.05 if self.ready else 1.0
             flags = _EKF_FLAGS_READY if self.ready else _EKF_FLAGS_BOOTING
             return mav.ekf_status_report_encode(flags, variance, variance, 0.05, 0.05, 0.0)
@@ -1512,31 +1869,32 @@ class SimVehicle:
             return mav.attitude_encode(t_ms, roll, pitch, 0.0, 0.0, 0.0, 0.0)
         if not self.ready:
             return None  # nothing below exists without a position estimate
+        est = self._estimated_position()  # what the estimator reports (altitude error)
         if msg_id == MSG_LOCAL_POSITION_NED:
-            return mav.local_position_ned_encode(t_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+            return mav.local_position_ned_encode(t_ms, est[0], est[1], est[2], v[0], v[1], v[2])
         if msg_id == MSG_GLOBAL_POSITION_INT:
             lat, lon = self._lat_lon_e7(p[0], p[1])
             return mav.global_position_int_encode(
                 t_ms,
                 lat,
                 lon,
-                round((self._config.origin_alt_m - p[2]) * 1000.0),
-                round(-p[2] * 1000.0),
+                round((self._config.origin_alt_m - est[2]) * 1000.0),
+                round((self._home_ned[2] - est[2]) * 1000.0),  # above home
                 round(v[0] * 100.0),
                 round(v[1] * 100.0),
                 round(v[2] * 100.0),
                 0,
             )
         if msg_id == MSG_HOME_POSITION:
-            start = self._config.start_position_ned_m
-            lat, lon = self._lat_lon_e7(start[0], start[1])
+            home = self._home_ned  # PX4 sets it again at arming (from its estimate)
+            lat, lon = self._lat_lon_e7(home[0], home[1])
             return mav.home_position_encode(
                 lat,
                 lon,
-                round(self._config.origin_alt_m * 1000.0),
-                start[0],
-                start[1],
-                start[2],
+                round(self._home_altitude_amsl_m() * 1000.0),
+                home[0],
+                home[1],
+                home[2],
                 [1.0, 0.0, 0.0, 0.0],
                 0.0,
                 0.0,
@@ -1802,6 +2160,11 @@ class SimFleet:
         return self._error
 
     @property
+    def configs(self) -> tuple[VehicleConfig, ...]:
+        """How each vehicle is built, in order."""
+        return self._configs
+
+    @property
     def addresses(self) -> tuple[tuple[int, Address], ...]:
         """(sysid, (host, port)) of every vehicle, in order (after :meth:`start`)."""
         return tuple((e.vehicle.sysid, e.sock.getsockname()) for e in self._endpoints)
@@ -1836,6 +2199,12 @@ class SimFleet:
         """Set the remaining charge (in [0, 1]) of vehicle ``sysid``."""
         endpoint = self._endpoint(sysid)
         self._call(lambda: endpoint.vehicle.set_battery_fraction(fraction))
+
+    def switch_mode(self, sysid: int, name: str) -> None:
+        """Switch vehicle ``sysid`` into mode ``name`` from outside the link (a pilot or
+        another ground station; :meth:`SimVehicle.switch_mode`)."""
+        endpoint = self._endpoint(sysid)
+        self._call(lambda: endpoint.vehicle.switch_mode(name))
 
     def push(self, sysid: int, accel_ned_mps2: Sequence[float]) -> None:
         """Set a constant disturbance acceleration (NED, m/s²) on vehicle ``sysid``."""

@@ -11,6 +11,8 @@ line, answering each with one line on stdout that starts with ``ok`` or ``error`
 ``pose-on SYSID``              resume LOCAL_POSITION_NED
 ``battery SYSID FRACTION``     set the remaining charge, FRACTION in [0, 1]
 ``push SYSID AN AE AD``        constant disturbance acceleration, NED, m/s²
+``mode SYSID NAME``            switch the mode from outside (a pilot's RC switch, another
+                               ground station): ``LOITER``, ``AUTO.LOITER``, ...
 ``garbage SYSID COUNT``        send COUNT random datagrams and COUNT NaN poses
 ``state``                      ``ok state {json}``: every vehicle's state, one line
 ``quit``                       ``ok quit``, then exit 0
@@ -31,7 +33,13 @@ import sys
 from collections.abc import Callable, Sequence
 
 from groundstation.errors import ConfigError
-from sim.mavlink_vehicle import ARGUMENTS_SOURCE, SimFleet, SimVehicleError, VehicleConfig
+from sim.mavlink_vehicle import (
+    ARGUMENTS_SOURCE,
+    AUTOPILOTS,
+    SimFleet,
+    SimVehicleError,
+    VehicleConfig,
+)
 from sim.process import serve_process
 
 GRID_SPACING_M = 2.0
@@ -137,7 +145,47 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-accel", type=float, default=3.0, help="m/s², horizontal")
     parser.add_argument("--max-speed", type=float, default=5.0, help="m/s, horizontal")
     parser.add_argument("--seed", type=int, default=0, help="seed of the garbage generator")
+    parser.add_argument(
+        "--autopilot",
+        default="ardupilot",
+        help="personality: ardupilot or px4, once for all vehicles or comma-separated per vehicle",
+    )
+    parser.add_argument(
+        "--altitude-error",
+        type=float,
+        default=None,
+        help=f"m the estimated altitude reads high (default {PX4_ALTITUDE_ERROR_M:g} for px4, "
+        "0 for ardupilot)",
+    )
     return parser
+
+
+PX4_ALTITUDE_ERROR_M = 0.3
+"""The default altitude error of a simulated PX4: its home then lies 0.3 m below its EKF
+origin, within what PX4 v1.16 SITL showed (0.75 m below to 0.4 m above)."""
+
+
+def parse_autopilots(text: str, count: int) -> list[str]:
+    """Parse ``--autopilot``: one personality for all ``count`` vehicles, or one each.
+
+    Raises:
+        ConfigError: On an unknown personality or the wrong count.
+    """
+    names = [name.strip() for name in text.split(",")]
+    if len(names) == 1:
+        names *= count
+    if len(names) != count:
+        raise ConfigError(
+            ARGUMENTS_SOURCE, "autopilot", f"{len(names)} personalities for {count} vehicles"
+        )
+    for name in names:
+        if name not in AUTOPILOTS:
+            raise ConfigError(
+                ARGUMENTS_SOURCE,
+                "autopilot",
+                f"must be one of {', '.join(AUTOPILOTS)}, got {name!r}",
+            )
+    return names
 
 
 def build_fleet(args: argparse.Namespace) -> SimFleet:
@@ -159,6 +207,7 @@ def build_fleet(args: argparse.Namespace) -> SimFleet:
         else parse_positions_ned(args.positions_ned, count)
     )
     key = None if args.signing_key is None else parse_signing_key(args.signing_key)
+    autopilots = parse_autopilots(args.autopilot, count)
     configs = [
         VehicleConfig(
             sysid=args.first_sysid + i,
@@ -168,11 +217,19 @@ def build_fleet(args: argparse.Namespace) -> SimFleet:
             max_speed_mps=args.max_speed,
             battery_flight_s=args.battery_flight_s,
             signing_key=key,
+            autopilot=autopilots[i],
+            altitude_error_m=_altitude_error(args.altitude_error, autopilots[i]),
         )
         for i, (north, east) in enumerate(positions)
     ]
     outputs = [parse_address(text) for text in args.out]
     return SimFleet(configs, base_port=args.base_port, outputs=outputs, seed=args.seed)
+
+
+def _altitude_error(value: float | None, autopilot: str) -> float:
+    if value is not None:
+        return value
+    return PX4_ALTITUDE_ERROR_M if autopilot == "px4" else 0.0
 
 
 def _sysid(text: str) -> int:
@@ -203,6 +260,7 @@ _ARITY = {
     "pose-on": 1,
     "battery": 2,
     "push": 4,
+    "mode": 2,
     "garbage": 2,
     "state": 0,
     "quit": 0,
@@ -241,6 +299,7 @@ def execute_command(fleet: SimFleet, line: str) -> tuple[str, bool]:
             "pose-on": lambda: fleet.pose_on(sysid),
             "battery": lambda: fleet.set_battery(sysid, _number(args[1], "battery")),
             "push": lambda: fleet.push(sysid, [_number(a, "push") for a in args[1:]]),
+            "mode": lambda: fleet.switch_mode(sysid, args[1]),
             "garbage": lambda: fleet.garbage(sysid, int(_number(args[1], "garbage"))),
         }
         actions[name]()

@@ -310,6 +310,10 @@ class SafetyFilter:
             [np.full(n_mates, 0.5 * self._r_sep), np.asarray(obstacle_radius_m, dtype=float)]
         )
         eta = _unit(mine[None] - points, fallback=warm_q[None] - points)  # (G, H, m)
+        if obstacle_position_m.shape[0]:
+            eta[n_mates:, -1] = _beside_ray(
+                mine[-1], obstacle_position_m, eta[n_mates:, -1], self._flock.sample_time_s
+            )
         rows = -np.einsum("gtm,tmv->gtv", eta, gamma_q).reshape(-1, h * m)  # −ηᵀS_qΓ_t U <= …
         const = np.einsum("gtm,gtm->gt", eta, free_q[None] - points)
         achieved = np.einsum("gtm,gtm->gt", eta, warm_q[None] - points)
@@ -384,6 +388,47 @@ class SafetyFilter:
         u = np.asarray(x, dtype=float)
         m = self._flock.dim
         return u, float(np.linalg.norm(u[:m] - nominal[0])) > UNCHANGED_TOLERANCE_MPS2
+
+
+def _beside_ray(
+    rest_m: FloatArray, obstacle_position_m: FloatArray, eta_m: FloatArray, sample_time_s: float
+) -> FloatArray:
+    """The directions of the terminal obstacle rows: away from each moving obstacle's ray.
+
+    A plan is at rest from t = H on, at ``rest_m``; an obstacle moving at constant velocity
+    (17) sweeps the ray from its position at H onwards. Where the rest point lies ahead on
+    that ray, the row keeps it r_o off the ray's line (η ⊥ the obstacle's velocity,
+    toward the rest point): then it stays r_o from the obstacle for ever, and the shifted
+    plan meets the same row at the next step (the ray only shortens). Behind the
+    obstacle, or for a static one, the row is the usual one (``eta_m``), which the
+    obstacle's motion only loosens.
+
+    Args:
+        rest_m: (m,) the own announced plan's position at t = H.
+        obstacle_position_m: (n_o, H, m) predicted obstacle positions.
+        eta_m: (n_o, m) the usual unit directions at t = H.
+        sample_time_s: T_s.
+    """
+    out = np.array(eta_m, dtype=float)
+    if obstacle_position_m.shape[1] < 2:
+        return out
+    velocity = (obstacle_position_m[:, -1] - obstacle_position_m[:, -2]) / sample_time_s
+    speed = np.linalg.norm(velocity, axis=1)
+    for o in np.flatnonzero(speed > 1e-9):
+        along = velocity[o] / speed[o]
+        rel = rest_m - obstacle_position_m[o, -1]
+        if float(along @ rel) < 0.0:
+            continue  # behind: the obstacle moves away
+        perp = rel - (along @ rel) * along
+        norm = float(np.linalg.norm(perp))
+        if norm < 1e-9:  # on the line: either side, one fixed choice
+            perp = np.zeros_like(along)
+            perp[0], perp[1] = -along[1], along[0]
+            if float(np.linalg.norm(perp)) < 1e-9:
+                perp[0] = 1.0
+            norm = float(np.linalg.norm(perp))
+        out[o] = perp / norm
+    return out
 
 
 def half_slack(

@@ -237,7 +237,8 @@ class SimProcess:
 
 
 class SitlProcess(SimProcess):
-    """The simulated ArduCopters of a mission (``python -m sim.sitl``).
+    """The simulated autopilots of a mission (``python -m sim.sitl``), each with its
+    vehicle's personality (``autopilot = "ardupilot"`` or ``"px4"``).
 
     Args:
         mission: The mission whose vehicles to simulate (MAVLink vehicles on
@@ -268,6 +269,8 @@ class SitlProcess(SimProcess):
             str(layout.first_sysid),
             "--positions-ned",
             positions,
+            "--autopilot",
+            ",".join(v.autopilot for v in mission.vehicles),  # each its own personality
             *extra_args,
         ]
         # A mission that installs its key meets vehicles without one, as out of the box.
