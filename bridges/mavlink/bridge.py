@@ -579,12 +579,12 @@ class MavlinkBridge:
         """Install a MAVLink 2 signing key on the vehicle, then sign with it.
 
         Sends SETUP_SIGNING (key and a wall-clock initial timestamp; resent every
-        ``command_timeout_s``). It has no answer: the key counts as installed when a
-        message from the vehicle arrives signed with it. From then on the bridge signs
-        everything and drops whatever is not signed with the key, and later connects
-        use it. Then one unsigned, harmless command (REQUEST_AUTOPILOT_CAPABILITIES, which
-        nothing else here sends) tells whether this link still obeys unsigned traffic
-        (it waits :data:`UNSIGNED_PROBE_S` more).
+        ``command_timeout_s``, at most ``command_retries`` times). It has no answer: the
+        key counts as installed when a message from the vehicle arrives signed with it.
+        From then on the bridge signs everything and drops whatever is not signed with
+        the key, and later connects use it. Then one unsigned, harmless command
+        (REQUEST_AUTOPILOT_CAPABILITIES, which nothing else here sends) tells whether
+        this link still obeys unsigned traffic (it waits :data:`UNSIGNED_PROBE_S` more).
 
         The key travels in clear: install it only over a link you trust. ArduPilot
         refuses SETUP_SIGNING while armed, and over any link but its first MAVLink
@@ -600,8 +600,9 @@ class MavlinkBridge:
         Raises:
             ValueError: A key that is not 32 bytes, or a non-positive timeout.
             CommandRejected: The vehicle is armed.
-            CommandTimeout: No message signed with the key in time (the reason says
-                whether it kept sending unsigned or signed with another key).
+            CommandTimeout: No message signed with the key after the last resend or by
+                ``timeout_s`` (the reason says whether it kept sending unsigned or signed
+                with another key).
             BridgeError: Not connected.
         """
         if len(key) != 32:

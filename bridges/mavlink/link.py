@@ -981,11 +981,13 @@ class MavlinkLink:
         install = self._install
         if install is None:
             return
-        if now >= install.request.deadline_s:
-            error = CommandTimeout(self.vehicle_id, self._install_failure(install))
+        waited = now - install.sent_at >= self._command_timeout_s
+        # Like a command: sent at most command_retries + 1 times, each given its timeout.
+        if now >= install.request.deadline_s or (waited and install.sends > self._command_retries):
+            error = CommandTimeout(self.vehicle_id, self._install_failure(install, now))
             self._finish_install(now, error)
             return
-        if now - install.sent_at < self._command_timeout_s:
+        if not waited:
             return
         if install.sends > 0 and self._armed:
             self._finish_install(
@@ -1011,14 +1013,14 @@ class MavlinkLink:
         if install.first_sent_at is None:
             install.first_sent_at = now
 
-    def _install_failure(self, install: _SigningInstall) -> str:
+    def _install_failure(self, install: _SigningInstall, now: float) -> str:
         signing = self._mav.signing
         wrong = int(signing.badsig_count) - install.wrong_at_start
         unsigned = int(signing.unsigned_count) - install.unsigned_at_start - wrong
+        since = now if install.first_sent_at is None else install.first_sent_at
         heard = (
-            f"signing: no message signed with the key within "
-            f"{install.request.deadline_s - (install.first_sent_at or 0.0):.1f} s of the first "
-            f"SETUP_SIGNING ({install.sends} sent)"
+            f"signing: no message signed with the key within {now - since:.1f} s of the "
+            f"first SETUP_SIGNING ({install.sends} sent)"
         )
         if wrong > 0:
             return (

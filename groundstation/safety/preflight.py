@@ -395,8 +395,8 @@ def flock_warnings(
             if int(action) in (0, 1, 2):
                 out.append(
                     f"COM_OBL_RC_ACT = {action:g} ({name}): when the setpoints stop for "
-                    "COM_OF_LOSS_T the vehicle is handed to a pilot's sticks; Land (4) or "
-                    "Hold (5) keeps it where it is"
+                    "COM_OF_LOSS_T the vehicle goes to a pilot's mode (PX4 SITL without RC "
+                    "was seen descending in it); Land (4) or Hold (5) says what it does"
                 )
             elif int(action) == 3:
                 out.append(

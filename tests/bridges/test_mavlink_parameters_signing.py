@@ -203,9 +203,11 @@ def test_a_vehicle_that_ignores_setup_signing_is_named() -> None:
             command_timeout_s=0.2,
         )
         with pytest.raises(CommandTimeout, match=r"still sends unsigned.*ignored SETUP_SIGNING"):
-            b.connect(2.0)
+            b.connect(30.0)
         b.close()
-        assert any(m.get_type() == "SETUP_SIGNING" for _, m, _ in fake.received)
+        # Sent like a command, with its retries, then given up (well before the 30 s).
+        sent = [m for _, m, _ in fake.received if m.get_type() == "SETUP_SIGNING"]
+        assert len(sent) == b.command_retries + 1
     finally:
         fake.close()
 
