@@ -266,15 +266,37 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out.print(flight_table(summary))
     if summary.log_path:
         out.print(f"log: {summary.log_path}")
-    return 0 if summary.completed else 1
+    return flight_exit_code(summary)
+
+
+EXIT_ENDED_EARLY = 1
+EXIT_COMPLETED_WITH_PROBLEMS = 3
+
+
+def flight_exit_code(summary: FlightSummary) -> int:
+    """0: the flight completed as told; 1 (:data:`EXIT_ENDED_EARLY`): it ended early
+    (an abort, a stop request); 3 (:data:`EXIT_COMPLETED_WITH_PROBLEMS`): the sequence
+    ran but a vehicle did not fly the flock as told (``FlightSummary.problems``).
+    2 is a mistake in the mission or the command line, before anything flew."""
+    if not summary.completed:
+        return EXIT_ENDED_EARLY
+    return EXIT_COMPLETED_WITH_PROBLEMS if summary.problems else 0
+
+
+def flight_outcome(summary: FlightSummary) -> str:
+    """``completed``, ``completed with N problems: ...`` or ``ended early (...)``."""
+    if not summary.completed:
+        return f"ended early ({summary.reason})"
+    if summary.problems:
+        count = len(summary.problems)
+        noun = "problem" if count == 1 else "problems"
+        return f"completed with {count} {noun}: " + "; ".join(summary.problems)
+    return "completed"
 
 
 def flight_table(summary: FlightSummary) -> Table:
     """The final summary of a flight as a table."""
-    table = Table(
-        title=f"flight {summary.mission}: "
-        + ("completed" if summary.completed else f"ended early ({summary.reason})")
-    )
+    table = Table(title=escape(f"flight {summary.mission}: {flight_outcome(summary)}"))
     table.add_column("vehicle")
     columns = ("status", "took off", "landed", "armed", "interlock", "setpoints", "max gap [ms]")
     for col in (*columns, "late steps"):
@@ -404,7 +426,7 @@ def _cmd_tui(args: argparse.Namespace) -> int:
     if summary is None:
         return 1
     _console().print(flight_table(summary))
-    return 0 if summary.completed else 1
+    return flight_exit_code(summary)
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -449,7 +471,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("run", help="fly a mission (headless, with progress lines)")
+    p = sub.add_parser(
+        "run",
+        help="fly a mission (headless, with progress lines)",
+        epilog="exit status: 0 completed; 1 ended early (abort, stop request); 2 a mistake "
+        "in the mission or the command line; 3 completed with problems (a vehicle did "
+        "not fly the flock as told: left GUIDED/OFFBOARD, never flew it)",
+    )
     p.add_argument(
         "mission",
         nargs="?",

@@ -138,7 +138,9 @@ class MissionSettings:
         pose_source: Where poses come from (``"mavlink"``: the vehicles' telemetry).
         setpoint_rate_hz: Rate at which bridges re-send the latest setpoint.
         connect_timeout_s: Per vehicle, until its first heartbeat.
-        ready_timeout_s: Per vehicle, until its estimator is ready.
+        ready_timeout_s: Per vehicle, until it lacks nothing (estimator, GPS, origin,
+            pose). The default allows a real cold start with margin: ArduCopter 4.7
+            SITL needs about 41 s to an EKF on GPS (PX4 SITL about 3 s).
         command_timeout_s: Per command (mode, arm, takeoff) including retries.
         altitude_gain: Vertical velocity per metre of altitude error (1/s).
         takeoff_tolerance_m: A vehicle has taken off when this close to the altitude.
@@ -151,7 +153,7 @@ class MissionSettings:
     pose_source: str = "mavlink"
     setpoint_rate_hz: float = 20.0
     connect_timeout_s: float = 10.0
-    ready_timeout_s: float = 30.0
+    ready_timeout_s: float = 90.0
     command_timeout_s: float = 5.0
     altitude_gain: float = 1.0
     takeoff_tolerance_m: float = 0.15

@@ -129,6 +129,10 @@ class VehicleSummary:
         max_setpoint_gap_s: Longest gap in its setpoint stream while streaming.
         late_plan_steps: Steps its controller's result came too late and it flew on
             the shifted last plan.
+        flock_cycles: Control cycles in which it flew under flock control and was in
+            the mode that obeys setpoints (GUIDED / OFFBOARD).
+        lost_control: Why it did not obey the station (the ``control_mode`` interlock's
+            detail, or its failed mode request), or "".
     """
 
     vehicle_id: str
@@ -140,6 +144,8 @@ class VehicleSummary:
     setpoints_sent: int
     max_setpoint_gap_s: float
     late_plan_steps: int = 0
+    flock_cycles: int = 0
+    lost_control: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,7 +154,8 @@ class FlightSummary:
 
     Attributes:
         mission: Mission name.
-        completed: Whether the whole sequence ran (no abort, no stop request).
+        completed: Whether the whole sequence ran (no abort, no stop request). A flight
+            that completed may still have ``problems``; :attr:`clean` is both.
         reason: Why it ended early ("" when completed).
         duration_s: Wall time from the first connect to the end.
         flock_s: Time spent flocking.
@@ -168,6 +175,9 @@ class FlightSummary:
         log_error: The log thread's first error, or None.
         controller_processes: Processes that ran the controller workers (the
             station's included).
+        problems: What went wrong although the sequence ran, one line per vehicle: a
+            vehicle that did not obey its setpoints (left GUIDED / OFFBOARD, or was
+            never put back into it after its takeoff), one that never flew the flock.
     """
 
     mission: str
@@ -189,6 +199,12 @@ class FlightSummary:
     log_path: str
     log_error: str | None
     controller_processes: int = 1
+    problems: tuple[str, ...] = ()
+
+    @property
+    def clean(self) -> bool:
+        """The whole sequence ran and every vehicle flew the flock as told."""
+        return self.completed and not self.problems
 
 
 POSE_GUARD_S = 0.004
@@ -198,6 +214,20 @@ room for the bridges' threads to take in a burst of poses and for stream jitter.
 MOCAP_POSE_GUARD_S = 0.0015
 """The same for a mocap source: every body's pose comes from one frame, published
 together by one thread, so only the frame's jitter needs room."""
+
+GUIDED_AFTER_TAKEOFF_DELAY_S = 1.0
+"""How long after an autopilot ended its own takeoff in HOLD (PX4: AUTO.TAKEOFF, then
+AUTO.LOITER) the station asks for GUIDED (OFFBOARD) again, streaming its altitude-hold
+setpoints meanwhile. Measured on PX4 v1.16 SITL: asking at the very moment of LOITER
+with zero-velocity setpoints froze the climb 0.6 m short (PX4 calls its takeoff done
+about 0.4-0.7 m below the target and climbs the rest in LOITER); with the station's
+altitude hold streaming, asking at once climbed on. A second lets PX4 settle into LOITER
+first; OFFBOARD itself needs only a setpoint within COM_OF_LOSS_T (docs/autopilots.md)."""
+
+TAKEOFF_SIGNAL_MIN_FRACTION = 0.5
+"""The autopilot's own end of takeoff counts only above this fraction of the takeoff
+height (PX4 measured: LOITER at 2.3-2.6 m of 3 m); the station's altitude hold climbs
+the rest."""
 
 
 def next_cycle_start(
@@ -268,6 +298,14 @@ class _Vehicle:
     plan: FloatArray | None = None  # (H, m) the last planned inputs, and when
     plan_t: float = 0.0
     late_plan_steps: int = 0  # late steps flown on the last plan
+    ground_z: float | None = None  # world z of the ground under it at takeoff (no home)
+    home_z: float = 0.0  # world z of its home (altitude hold: home + takeoff altitude)
+    saw_takeoff: bool = False  # its autopilot reported its own takeoff in progress
+    guided_due_s: float | None = None  # when to ask for GUIDED again after the takeoff
+    guided_request: concurrent.futures.Future[None] | None = None
+    disobeying: bool = False  # it left the mode that obeys setpoints while steered
+    lost_control: str = ""  # why it did not obey (for the summary)
+    flock_cycles: int = 0  # control cycles under flock control in GUIDED
 
 
 class Station:
@@ -371,6 +409,7 @@ class Station:
         """Set when the mission step of that name starts (tests and the TUI wait on them)."""
         self._last_step: FlockStepResult | None = None
         self._operator_lock = threading.Lock()
+        self._altitude_m = mission.takeoff_altitude_m
 
     # ------------------------------------------------------------------ public
 
@@ -618,9 +657,7 @@ class Station:
 
     def _prearm(self) -> None:
         timeout = self.mission.settings.ready_timeout_s
-        failures = self._parallel(
-            "wait ready", lambda v: v.bridge.wait_ready(timeout), self._vehicles
-        )
+        failures = self._wait_ready(timeout)
         if failures:
             raise MissionAborted("not ready: " + ", ".join(f"{v.vid} ({e})" for v, e in failures))
         self._wait_for_poses(timeout)
@@ -631,6 +668,36 @@ class Station:
         if problems:
             raise MissionAborted("pre-arm checks failed: " + "; ".join(problems))
         self._progress("pre-arm checks passed")
+
+    def _wait_ready(self, timeout_s: float) -> list[tuple[_Vehicle, Exception]]:
+        """Every vehicle's ``wait_ready`` at once; meanwhile, every progress interval, a
+        line with how long the station has waited and what each vehicle still lacks
+        (``Telemetry.not_ready``: EKF flags by name, GPS fix, pose, origin)."""
+        start = self._clock()
+        futures = {v.commands.submit(v.bridge.wait_ready, timeout_s): v for v in self._vehicles}
+        pending = set(futures)
+        while pending:
+            _, pending = concurrent.futures.wait(pending, timeout=self._progress_s)
+            if not pending:
+                break
+            waiting = sorted((futures[f] for f in pending), key=lambda v: v.index)
+            lacking = []
+            for v in waiting:
+                tel = v.bridge.telemetry()
+                what = ", ".join(tel.not_ready) if tel.not_ready else "a fresh pose"
+                lacking.append(f"{v.vid} lacks {what}")
+            self._progress(
+                f"waiting for {len(waiting)} of {len(self._vehicles)} vehicles to be ready "
+                f"({self._clock() - start:.0f} s of {timeout_s:g} s): " + "; ".join(lacking)
+            )
+        failures: list[tuple[_Vehicle, Exception]] = []
+        for fut, v in futures.items():
+            try:
+                fut.result()
+            except Exception as e:  # collected and reported with the vehicle's name
+                failures.append((v, e))
+                self._progress(f"{v.vid}: wait ready failed: {e}")
+        return failures
 
     def _check_parameters(self) -> list[str]:
         """Read the autopilot parameters of every MAVLink vehicle (all at once, each on
@@ -692,8 +759,24 @@ class Station:
         self._progress(f"armed {len(self._vehicles)} vehicles in GUIDED")
 
     def _takeoff(self, altitude_m: float) -> None:
+        """Take off to ``altitude_m`` above each vehicle's home, and put each back into
+        the mode that obeys setpoints where its autopilot leaves another by design.
+
+        A vehicle is up when its height above its home is within the takeoff tolerance,
+        or when its autopilot says its own takeoff has ended (``Telemetry.taking_off``
+        seen and gone; in GUIDED, or in HOLD as PX4's AUTO.LOITER) above
+        :data:`TAKEOFF_SIGNAL_MIN_FRACTION` of the height: it then hovers on the
+        station's altitude hold (home + ``altitude_m``). One that ended its takeoff in
+        HOLD is asked for GUIDED (PX4 OFFBOARD) :data:`GUIDED_AFTER_TAKEOFF_DELAY_S`
+        later; the step ends once every vehicle is up and every such request answered
+        (one that failed trips the ``control_mode`` interlock when flocking starts).
+        """
+        self._altitude_m = altitude_m
         timeout = self.mission.settings.command_timeout_s
         ready = [v for v in self._vehicles if v.status == Status.ARMED]
+        for v in ready:  # where the ground is, for a vehicle that reports no home
+            pose = v.bridge.telemetry().pose
+            v.ground_z = None if pose is None else float(pose.position_enu_m[2])
         failures = self._parallel("takeoff", lambda v: v.bridge.takeoff(altitude_m, timeout), ready)
         for v in ready:
             if all(v is not f[0] for f in failures):
@@ -706,25 +789,82 @@ class Station:
         limit = self._clock() + altitude_m / min(climb, 1.0) + 15.0
         tol = self.mission.settings.takeoff_tolerance_m
 
-        def up() -> bool:
+        def up(now: float) -> bool:
             done = True
             for v in self._vehicles:
-                if v.status != Status.TAKING_OFF:
-                    continue
-                pose = v.bridge.telemetry().pose
-                if pose is not None and abs(pose.position_enu_m[2] - altitude_m) <= tol:
-                    v.status = Status.FLOCKING
-                    v.took_off = True
-                    v.bridge.send_setpoint(self._hover(v, pose))
-                else:
+                if v.status == Status.TAKING_OFF:
+                    done = self._took_off(v, altitude_m, tol, now) and done
+                if v.guided_due_s is not None and now >= v.guided_due_s:
+                    v.guided_due_s = None
+                    v.guided_request = v.commands.submit(
+                        v.bridge.set_mode, FlightMode.GUIDED, timeout
+                    )
+                if v.guided_due_s is not None or self._guided_pending(v):
                     done = False
             return done
 
-        self._run_cycles(until=lambda now: up() or now > limit, control=False)
+        self._run_cycles(until=lambda now: up(now) or now > limit, control=False)
         slow = [v.vid for v in self._vehicles if v.status == Status.TAKING_OFF]
         if slow:
             raise MissionAborted(f"{', '.join(slow)} did not reach {altitude_m:g} m in time")
         self._progress(f"all {len(self._vehicles)} vehicles at {altitude_m:g} m")
+
+    def _took_off(self, v: _Vehicle, altitude_m: float, tol: float, now: float) -> bool:
+        """Whether ``v`` (taking off) is up now; if so it joins the flock's hover."""
+        tel = v.bridge.telemetry()
+        if tel.taking_off:
+            v.saw_takeoff = True
+        pose = tel.pose
+        if pose is None:
+            return False
+        v.home_z = self._home_z(v, tel)
+        height = float(pose.position_enu_m[2]) - v.home_z
+        reached = abs(height - altitude_m) <= tol
+        signalled = (
+            v.saw_takeoff
+            and not tel.taking_off
+            and tel.armed
+            and not tel.landed
+            and tel.mode in (FlightMode.GUIDED, FlightMode.HOLD)
+            and height >= TAKEOFF_SIGNAL_MIN_FRACTION * altitude_m
+        )
+        if not (reached or signalled):
+            return False
+        v.status = Status.FLOCKING
+        v.took_off = True
+        v.bridge.send_setpoint(self._hover(v, pose))
+        if tel.mode is FlightMode.HOLD:  # the autopilot's own end of takeoff (PX4)
+            v.guided_due_s = now + GUIDED_AFTER_TAKEOFF_DELAY_S
+            line = (
+                f"{v.vid}: takeoff ended in {tel.mode_name} at {height:.2f} m above home; "
+                f"asking for GUIDED in {GUIDED_AFTER_TAKEOFF_DELAY_S:g} s"
+            )
+            self._progress(line)
+            self._mission_event(line)
+        return True
+
+    def _guided_pending(self, v: _Vehicle) -> bool:
+        """Whether ``v``'s request for GUIDED after its takeoff is still running; when it
+        has ended in failure, the failure is reported (once)."""
+        request = v.guided_request
+        if request is None:
+            return False
+        if not request.done():
+            return True
+        v.guided_request = None
+        error = request.exception()
+        if error is not None:
+            v.lost_control = f"not put back into GUIDED after its takeoff: {error}"
+            self._failed(v, f"GUIDED after takeoff failed: {error}")
+        return False
+
+    def _home_z(self, v: _Vehicle, tel: Telemetry) -> float:
+        """World z of ``v``'s home (m): its autopilot's HOME_POSITION where the bridge
+        reports it, else the ground it stood on at takeoff, else 0."""
+        home = getattr(tel, "home_enu_m", None)  # a bridge that reports its home
+        if home is not None:
+            return float(home[2])
+        return 0.0 if v.ground_z is None else v.ground_z
 
     def _flock(self, duration_s: float) -> None:
         assert self._dmpc is not None  # started by fly(), since the sequence flocks
@@ -810,14 +950,28 @@ class Station:
                 tel = dataclasses.replace(tel, pose=self._poses.pose(v.vid))
             if tel.pose is not None:
                 v.last_pose = tel.pose
+            v.home_z = self._home_z(v, tel)
             flying = v.status in (Status.FLOCKING, Status.OVERRIDDEN) and v.took_off
             views[v.vid] = VehicleView(
                 tel,
                 ControllerHealth(v.last_result_s, v.error, v.fallback_streak),
                 flying,
                 controlled=control and v.status == Status.FLOCKING and not self._paused,
+                steered=self._steered(v),
             )
         return views
+
+    def _steered(self, v: _Vehicle) -> bool:
+        """Whether the station steers ``v`` with setpoints now, so that it must be in
+        GUIDED: flocking (once its request for GUIDED after the takeoff, if any, has
+        been answered), or braking / held on the station's stop setpoints."""
+        if not v.took_off or v.guided_due_s is not None or v.guided_request is not None:
+            return False
+        if v.status == Status.FLOCKING:
+            return True
+        return v.status == Status.OVERRIDDEN and (
+            v.operator_hold or self.supervisor.action(v.vid) == Action.BRAKE
+        )
 
     def _drain_operator(self) -> None:
         with self._operator_lock:
@@ -840,6 +994,7 @@ class Station:
             self._control(now, deadline, views, reference, obstacles)
         else:
             self._hold_overridden(views)
+            self._hover_flocking(views)
         self._measure(views, obstacles)  # after the setpoints are out: not on their path
         self._log_cycle(now, views, control, reference, obstacles)
         self._publish_snapshot(now, views, reference, obstacles)
@@ -850,6 +1005,11 @@ class Station:
     def _apply(self, events: Sequence[InterlockEvent]) -> None:
         self._recent = (self._recent + list(events))[-50:]
         for ev in events:
+            if ev.kind == "control_mode" and ev.vehicle_id in self._by_id:
+                v = self._by_id[ev.vehicle_id]
+                v.disobeying = True
+                if not v.lost_control:
+                    v.lost_control = ev.detail.removeprefix(f"{v.vid}: ")
             self._progress(
                 f"interlock {ev.kind} {ev.vehicle_id or 'all'}: {ev.action.name} ({ev.detail})"
             )
@@ -1000,6 +1160,20 @@ class Station:
                     [pose.position_enu_m[:2], pose.velocity_enu_mps[:2]]
                 )
                 poses[v.index] = pose
+                if views[v.vid].telemetry.mode is FlightMode.GUIDED:
+                    v.flock_cycles += 1
+            elif (
+                v.disobeying
+                and self._airborne(v)
+                and pose is not None
+                and pose_finite(pose)
+                and now - pose.time_s <= pose_timeout
+            ):
+                # Out of the station's control but measured: where it is, moving as it
+                # moves (its autopilot or its pilot flies it, not the station's stop).
+                obstacles.append(
+                    Obstacle(pose.position_enu_m[:2], pose.velocity_enu_mps[:2], flock.r_sep_m)
+                )
             elif self._airborne(v) and v.last_pose is not None:
                 # Not under flock control but in the air: an obstacle for the others.
                 # Braking or lost: it ends (and is held) at its stopping point.
@@ -1069,6 +1243,11 @@ class Station:
                 pose = views[v.vid].telemetry.pose
                 if pose is None or not pose_finite(pose):
                     continue  # the bridge keeps its last setpoint; the pose monitors act
+                if v.disobeying:
+                    # It does not fly the stop; should it come back to GUIDED, it stops
+                    # where it is then, not back at where the stop began.
+                    self._send(v, self._hover(v, pose), None)
+                    continue
                 if v.stop is None:
                     flock = self.mission.flock
                     v.stop = StopProfile.begin(
@@ -1078,7 +1257,18 @@ class Station:
                         flock.max_speed_mps,
                         flock.max_accel_mps2,
                     )
-                self._send(v, self._stop_setpoint(pose, v.stop, now), None)
+                self._send(v, self._stop_setpoint(v, pose, v.stop, now), None)
+
+    def _hover_flocking(self, views: Mapping[str, VehicleView]) -> None:
+        """Outside control cycles (the others still climbing, the operator deciding, the
+        PX4 OFFBOARD request after takeoff): each vehicle up and waiting for the flock
+        hovers on the altitude hold, refreshed every cycle."""
+        for v in self._vehicles:
+            if v.status != Status.FLOCKING or not v.took_off or self._paused:
+                continue
+            pose = views[v.vid].telemetry.pose
+            if pose is not None and pose_finite(pose):
+                self._send(v, self._hover(v, pose), None)
 
     def _stopping_point(self, pose: Pose) -> FloatArray:
         """Where braking at ū from the measured velocity ends (xy): the guess for a
@@ -1088,30 +1278,33 @@ class Station:
             float(np.linalg.norm(vel)) / (2.0 * self.mission.flock.max_accel_mps2)
         )
 
-    def _stop_setpoint(self, pose: Pose, stop: StopProfile, now: float) -> Setpoint:
+    def _stop_setpoint(self, v: _Vehicle, pose: Pose, stop: StopProfile, now: float) -> Setpoint:
         """The stop's velocity and deceleration, with feedback onto its position."""
         position, velocity, accel = stop.at(now)
         gain = self.mission.settings.altitude_gain
         vxy = velocity + gain * (position - pose.position_enu_m[:2])
-        vel = np.array([vxy[0], vxy[1], self._vertical_velocity(pose)])
+        vel = np.array([vxy[0], vxy[1], self._vertical_velocity(v, pose)])
         if not accel.any():  # stopped: hold the end point against drift (wind, a push)
             return Setpoint(SetpointKind.VELOCITY, vel, np.zeros(3))
         return Setpoint(SetpointKind.VELOCITY_ACCEL, vel, np.array([accel[0], accel[1], 0.0]))
 
-    def _vertical_velocity(self, pose: Pose) -> float:
-        err = self.mission.takeoff_altitude_m - float(pose.position_enu_m[2])
+    def _vertical_velocity(self, v: _Vehicle, pose: Pose) -> float:
+        """The altitude hold: toward ``v``'s own home height + the takeoff altitude."""
+        err = v.home_z + self._altitude_m - float(pose.position_enu_m[2])
         return self.mission.settings.altitude_gain * err
 
     def _flock_setpoint(self, v: _Vehicle, pose: Pose, u: FloatArray) -> Setpoint:
         ts = self.mission.flock.sample_time_s
         vxy = pose.velocity_enu_mps[:2] + ts * u  # the planned velocity one step ahead (3)
-        vel = np.array([vxy[0], vxy[1], self._vertical_velocity(pose)])
+        vel = np.array([vxy[0], vxy[1], self._vertical_velocity(v, pose)])
         acc = np.array([u[0], u[1], 0.0])
         return Setpoint(SetpointKind.VELOCITY_ACCEL, vel, acc)
 
     def _hover(self, v: _Vehicle, pose: Pose) -> Setpoint:
         return Setpoint(
-            SetpointKind.VELOCITY, np.array([0.0, 0.0, self._vertical_velocity(pose)]), np.zeros(3)
+            SetpointKind.VELOCITY,
+            np.array([0.0, 0.0, self._vertical_velocity(v, pose)]),
+            np.zeros(3),
         )
 
     def _send(self, v: _Vehicle, setpoint: Setpoint, pose: Pose | None) -> None:
@@ -1339,6 +1532,8 @@ class Station:
                     tel.setpoints_sent,
                     tel.max_setpoint_gap_s,
                     v.late_plan_steps,
+                    v.flock_cycles,
+                    v.lost_control,
                 )
             )
         return FlightSummary(
@@ -1361,7 +1556,25 @@ class Station:
             log_path=str(self._log.path) if self._log is not None else "",
             log_error=self._log.error if self._log is not None else None,
             controller_processes=self.controller_processes,
+            problems=self._problems(),
         )
+
+    def _problems(self) -> tuple[str, ...]:
+        """One line per vehicle that did not fly the flock as told (for the summary)."""
+        flocked = self._flock_start is not None
+        out = []
+        for v in self._vehicles:
+            never = flocked and v.took_off and v.flock_cycles == 0
+            if v.lost_control and never:
+                out.append(f"{v.vid} never flew the flock: {v.lost_control}")
+            elif v.lost_control:
+                out.append(
+                    f"{v.vid} left the station's control after {v.flock_cycles} flock "
+                    f"cycles: {v.lost_control}"
+                )
+            elif never:
+                out.append(f"{v.vid} never flew the flock")
+        return tuple(out)
 
     def _shutdown(self) -> None:
         if self._dmpc is not None:

@@ -36,7 +36,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-from bridges.base import FloatArray, Pose, Telemetry
+from bridges.base import FlightMode, FloatArray, Pose, Telemetry
 from groundstation.safety.choke import ChokeResult
 from groundstation.safety.errors import KillRejected, SafetyError, UnknownVehicle
 from groundstation.safety.fence import Geofence
@@ -60,6 +60,7 @@ KINDS: tuple[str, ...] = (
     "battery_low",
     "battery_critical",
     "controller_failure",
+    "control_mode",
     "estop",
     "kill",
     "prearm",
@@ -74,6 +75,7 @@ _MONITORED = (
     "geofence",
     "separation",
     "controller_failure",
+    "control_mode",
     "battery_critical",
     "battery_low",
 )
@@ -98,6 +100,16 @@ DEFAULT_ACTIONS: Mapping[str, Action] = MappingProxyType(
         "battery_critical": Action.LAND,
         # No (valid) controller output: hover in place; the operator decides.
         "controller_failure": Action.BRAKE,
+        # Not in the mode that obeys setpoints (GUIDED / OFFBOARD): a pilot took over, an
+        # autopilot failsafe (RTL, LAND, PX4's OFFBOARD loss) or another ground station
+        # switched it, or PX4 stayed in AUTO.LOITER after its takeoff. The station
+        # cannot steer it: it leaves the flock, and the others treat it as an obstacle
+        # where it is measured. The vehicle itself is told nothing (no mode command): a
+        # mode command would fight the pilot or cancel the autopilot's own failsafe.
+        # BRAKE only streams a hover at its current position, which it ignores unless
+        # it comes back to GUIDED, and then it stops there instead of flying a stale
+        # flock command.
+        "control_mode": Action.BRAKE,
         "estop": Action.LAND,
         "kill": Action.KILL,
         # Reports, not interlocks.
@@ -133,6 +145,9 @@ class InterlockConfig:
         fence_lookahead_s: The predicted position p + v·lookahead must stay inside the
             fence (0 checks the measured position only).
         kill_confirm_s: A kill request must be confirmed within this window.
+        mode_timeout_s: A vehicle the station steers with setpoints that shows another
+            mode than GUIDED for longer than this is out of control (``control_mode``);
+            0: from the first heartbeat that shows it.
         clamped_report_interval_s: At most one ``setpoint_clamped`` (and one
             ``setpoint_replaced``) event per vehicle per this interval.
         actions: Action per kind; kinds not given keep :data:`DEFAULT_ACTIONS`. Stored
@@ -155,6 +170,7 @@ class InterlockConfig:
     fence_lookahead_s: float = 1.0
     kill_confirm_s: float = 5.0
     clamped_report_interval_s: float = 1.0
+    mode_timeout_s: float = 0.0
     actions: Mapping[str, Action] = field(default_factory=lambda: DEFAULT_ACTIONS)
 
     def __post_init__(self) -> None:
@@ -170,6 +186,7 @@ class InterlockConfig:
         ):
             _positive(name, getattr(self, name))
         _positive("fence_lookahead_s", self.fence_lookahead_s, allow_zero=True)
+        _positive("mode_timeout_s", self.mode_timeout_s, allow_zero=True)
         if isinstance(self.infeasible_limit, bool) or not isinstance(self.infeasible_limit, int):
             raise ValueError(
                 f"InterlockConfig.infeasible_limit must be an int, got {self.infeasible_limit!r}"
@@ -249,12 +266,17 @@ class VehicleView:
         controlled: Its flock controller is meant to be producing results (it flocks and
             the flock is not paused); only then is the controller's health checked.
             Without a result yet, its timeout runs from when this last became true.
+        steered: The station steers it with setpoints (flocking, braking, holding on
+            velocity setpoints), so it must be in the mode that obeys them
+            (``FlightMode.GUIDED``: ArduCopter GUIDED, PX4 OFFBOARD); checked only while
+            ``flying``.
     """
 
     telemetry: Telemetry
     controller: ControllerHealth
     flying: bool
     controlled: bool = True
+    steered: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -315,6 +337,7 @@ class SafetySupervisor:
         # (vehicle, kind) -> highest level reported while the condition lasts.
         self._active: dict[tuple[str, str], int] = {}
         self._controlled_since: dict[str, float] = {}
+        self._disobeying_since: dict[str, float] = {}
         self._kill_requests: dict[str, tuple[str | None, float]] = {}
         # (vehicle, kind) -> (time of the last report, setpoints not reported since).
         self._setpoint_reports: dict[tuple[str, str], tuple[float, int]] = {}
@@ -393,6 +416,8 @@ class SafetySupervisor:
                 self._controlled_since.setdefault(vehicle_id, now_s)
             else:
                 self._controlled_since.pop(vehicle_id, None)
+            if maybe_view is None or not (maybe_view.flying and maybe_view.steered):
+                self._disobeying_since.pop(vehicle_id, None)
             for found_condition in self._vehicle_conditions(now_s, vehicle_id, maybe_view):
                 found[vehicle_id][found_condition.kind] = found_condition
         for vehicle_id, found_condition in self._separation_conditions(views):
@@ -468,7 +493,27 @@ class SafetySupervisor:
         controller = self._controller_problems(now_s, vehicle_id, view) if view.controlled else []
         if controller:
             add("controller_failure", "; ".join(controller))
+        mode = self._mode_problem(now_s, vehicle_id, view) if link is None else None
+        if mode is not None:
+            add("control_mode", mode)
         return out
+
+    def _mode_problem(self, now_s: float, vehicle_id: str, view: VehicleView) -> str | None:
+        """Why a steered vehicle does not obey its setpoints, once it has shown another
+        mode than GUIDED for ``mode_timeout_s``; None while it obeys."""
+        tel = view.telemetry
+        if not view.steered or tel.mode is FlightMode.GUIDED:
+            self._disobeying_since.pop(vehicle_id, None)
+            return None
+        since = self._disobeying_since.setdefault(vehicle_id, now_s)
+        timeout = self._config.mode_timeout_s
+        if now_s - since < timeout:
+            return None
+        lasting = f" for {now_s - since:.2f} s (timeout {timeout:.2f} s)" if timeout > 0 else ""
+        return (
+            f"in {tel.mode_name}, not in the mode that obeys setpoints (GUIDED / OFFBOARD)"
+            f"{lasting}: it ignores the station's setpoints"
+        )
 
     def _link_problem(self, now_s: float, tel: Telemetry) -> str | None:
         heartbeat = tel.last_heartbeat_s
