@@ -7,18 +7,23 @@ CRTP, ...) into these types and nowhere else does any translation happen.
 
 Times are the station's monotonic clock (``time.monotonic()``) at which the bridge
 received the data, so that the safety layer can compare ages across vehicles.
+
+A MAVLink vehicle reports its position about its own EKF origin; its bridge converts it
+into the world frame (:mod:`groundstation.geodesy`) once it knows both that origin and the
+world origin (``Telemetry.frame_known``), and reports no pose until then.
 """
 
 from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from groundstation.errors import GroundStationError
+from groundstation.geodesy import GeodeticPoint
 
 FloatArray = NDArray[np.float64]
 
@@ -149,6 +154,13 @@ class Telemetry:
         taking_off: The autopilot reports its own takeoff in progress (PX4 AUTO.TAKEOFF,
             EXTENDED_SYS_STATE landed_state TAKEOFF); its end is the autopilot's own
             acceptance of the takeoff.
+        frame_known: Whether the bridge can put the vehicle in the world frame (a MAVLink
+            bridge: its EKF origin and the world origin are both known); while False,
+            ``pose`` is None. Bridges whose vehicles report in the world frame: True.
+        ekf_origin: The vehicle's EKF origin (GPS_GLOBAL_ORIGIN), or None if unknown or
+            the vehicle has none.
+        home_enu_m: (3,) read-only: the vehicle's home (HOME_POSITION) in the world frame,
+            m, or None if unknown.
     """
 
     vehicle_id: str
@@ -167,6 +179,13 @@ class Telemetry:
     time_s: float
     not_ready: tuple[str, ...] = ()
     taking_off: bool = False
+    frame_known: bool = True
+    ekf_origin: GeodeticPoint | None = None
+    home_enu_m: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        if self.home_enu_m is not None:
+            object.__setattr__(self, "home_enu_m", _frozen3(self.home_enu_m, "home_enu_m"))
 
     @classmethod
     def unconnected(cls, vehicle_id: str, mode_name: str, time_s: float) -> Telemetry:
@@ -187,6 +206,7 @@ class Telemetry:
             max_setpoint_gap_s=0.0,
             time_s=time_s,
             not_ready=("no link",),
+            frame_known=False,
         )
 
 
@@ -228,6 +248,16 @@ class SigningSetup:
     confirmed_after_s: float
     setup_messages: int
     unsigned_accepted: bool | None
+
+
+@runtime_checkable
+class WorldFrameBridge(Protocol):
+    """A bridge whose vehicle reports about an origin of its own (MAVLink): it has to be
+    told the world origin before it can report poses in the world frame."""
+
+    def use_world_frame(self, origin: GeodeticPoint) -> None:
+        """Convert between the vehicle's frame and the world ENU frame about ``origin``."""
+        ...
 
 
 class VehicleBridge(Protocol):
@@ -303,4 +333,5 @@ __all__ = [
     "SigningSetup",
     "Telemetry",
     "VehicleBridge",
+    "WorldFrameBridge",
 ]

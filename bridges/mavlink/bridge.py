@@ -60,10 +60,12 @@ from bridges.mavlink.link import (
     SendVision,
     StopStream,
     StreamSetpoint,
+    UseWorldFrame,
     VerifyArmed,
     VerifyMode,
 )
 from bridges.mavlink.modes import mode_request
+from groundstation.geodesy import GeodeticPoint
 
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_SET_MODE = 176
@@ -124,6 +126,15 @@ class MavlinkBridge:
             (:meth:`setup_signing`) before anything else: the key goes over this link
             in clear, so only over a link you trust (USB, a cable, a simulator on this
             host). Until it is confirmed the link hears unsigned traffic too.
+        world_origin: The world origin (the same for every vehicle of a flight), or None
+            until :meth:`use_world_frame` gives it. Poses are reported in the world ENU
+            frame about it, converted from the vehicle's NED about its own EKF origin
+            (learnt from GPS_GLOBAL_ORIGIN, asked for with REQUEST_MESSAGE until known):
+            until both origins are known ``telemetry().pose`` is None and
+            ``frame_known`` False.
+        share_origin: While the vehicle reports no EKF origin, give it the world's
+            (SET_GPS_GLOBAL_ORIGIN, resent every 2 s until it reports one). A vehicle
+            with an origin of its own keeps it.
 
     Attributes:
         vehicle_id: The mission's name of the vehicle. The other arguments are kept
@@ -152,6 +163,8 @@ class MavlinkBridge:
         clock: Callable[[], float] = time.monotonic,
         mode_settle_s: float = 1.0,
         install_signing: bool = False,
+        world_origin: GeodeticPoint | None = None,
+        share_origin: bool = False,
     ) -> None:
         if not 1 <= target_system <= 255:
             raise ValueError(f"target_system must be in 1..255, got {target_system}")
@@ -194,6 +207,8 @@ class MavlinkBridge:
         self.command_retries = int(command_retries)
         self.mode_settle_s = float(mode_settle_s)
         self.install_signing = bool(install_signing)
+        self.share_origin = bool(share_origin)
+        self._world_origin = world_origin
         self._signing_key = None if signing_key is None else bytes(signing_key)
         self._signing_setup: SigningSetup | None = None
         self._clock = clock
@@ -245,6 +260,8 @@ class MavlinkBridge:
                     signing_key=self._signing_key,
                     clock=self._clock,
                     accept_unsigned=self.install_signing,
+                    world_origin=self._world_origin,
+                    share_origin=self.share_origin,
                 )
                 link.start()
                 self._link = link
@@ -513,6 +530,19 @@ class MavlinkBridge:
         """
         codec.vision_fields(pose)
         self._require_link().post(SendVision(pose))
+
+    def use_world_frame(self, origin: GeodeticPoint) -> None:
+        """Report poses in the world ENU frame about ``origin`` from now on.
+
+        Safe from any thread, before or after :meth:`connect`; calling it again with the
+        same origin changes nothing. A different origin drops the current pose (it was in
+        the old world frame) until the next LOCAL_POSITION_NED.
+        """
+        with self._lock:
+            self._world_origin = origin
+            link = self._link
+        if link is not None and link.alive:
+            link.post(UseWorldFrame(origin))
 
     def set_global_origin(
         self, latitude_deg: float, longitude_deg: float, altitude_m: float

@@ -1,8 +1,13 @@
 """Wire fields ↔ the station's types: pure functions, no sockets, no threads.
 
 Everything that turns a MAVLink field into a station value (or back) is here, so that
-tests can check the numbers without a peer. Frames are converted with
-:mod:`bridges.mavlink.frames` only.
+tests can check the numbers without a peer. Positions, velocities and accelerations go
+between a vehicle's NED frame (about its EKF origin) and the world ENU frame with the
+vehicle's :class:`~groundstation.geodesy.FrameTransform`; the plain axis swap is
+:mod:`bridges.mavlink.frames`, used where no vehicle origin is involved (external poses,
+which are in the world frame the vehicle fuses, and setpoints before the frame is known:
+a velocity's direction differs between the two by the angle between the tangent planes,
+1.6e-7 rad per metre between the origins).
 """
 
 from __future__ import annotations
@@ -13,7 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from bridges.base import Pose, Setpoint, SetpointKind
-from bridges.mavlink.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned
+from bridges.mavlink.frames import enu_to_ned, yaw_enu_to_ned
+from groundstation.geodesy import FrameTransform, GeodesyError, GeodeticPoint, geodetic_to_enu
 
 # SET_POSITION_TARGET_LOCAL_NED.type_mask: a set bit means "ignore this field".
 IGNORE_YAW = 1024
@@ -107,8 +113,12 @@ def _triple(values: np.ndarray) -> tuple[float, float, float]:
     return float(values[0]), float(values[1]), float(values[2])
 
 
-def setpoint_to_wire(setpoint: Setpoint) -> SetpointWire:
-    """Convert a world-frame setpoint to its MAVLink fields (ENU → NED).
+def setpoint_to_wire(setpoint: Setpoint, transform: FrameTransform | None = None) -> SetpointWire:
+    """Convert a world-frame setpoint to its MAVLink fields (world ENU → vehicle NED).
+
+    Args:
+        setpoint: The setpoint in the world frame.
+        transform: The vehicle's frame; None: the plain axis swap (before it is known).
 
     Raises:
         ValueError: If any number of the setpoint is not finite, or too large for the
@@ -123,42 +133,90 @@ def setpoint_to_wire(setpoint: Setpoint) -> SetpointWire:
         raise ValueError("setpoint has a component beyond float32 range")
     mask = _TYPE_MASKS[setpoint.kind]
     zero = (0.0, 0.0, 0.0)
+    rotate = enu_to_ned if transform is None else transform.rotate_world_enu_to_ned
     velocity = (
-        zero
-        if setpoint.kind is SetpointKind.ACCEL
-        else _triple(enu_to_ned(setpoint.velocity_enu_mps))
+        zero if setpoint.kind is SetpointKind.ACCEL else _triple(rotate(setpoint.velocity_enu_mps))
     )
     accel = (
-        zero
-        if setpoint.kind is SetpointKind.VELOCITY
-        else _triple(enu_to_ned(setpoint.accel_enu_mps2))
+        zero if setpoint.kind is SetpointKind.VELOCITY else _triple(rotate(setpoint.accel_enu_mps2))
     )
     yaw = 0.0
     if setpoint.yaw_enu_rad is not None:
         mask &= ~IGNORE_YAW
-        yaw = yaw_enu_to_ned(setpoint.yaw_enu_rad)
+        yaw = (
+            yaw_enu_to_ned(setpoint.yaw_enu_rad)
+            if transform is None
+            else transform.yaw_world_enu_to_ned(setpoint.yaw_enu_rad)
+        )
     return SetpointWire(mask, velocity, accel, yaw)
 
 
 def pose_from_local_position_ned(
-    x: float, y: float, z: float, vx: float, vy: float, vz: float, time_s: float
+    x: float,
+    y: float,
+    z: float,
+    vx: float,
+    vy: float,
+    vz: float,
+    time_s: float,
+    *,
+    transform: FrameTransform,
 ) -> Pose | None:
-    """The ENU pose of a LOCAL_POSITION_NED, or None if any field is not finite.
+    """The world ENU pose of a LOCAL_POSITION_NED, or None if any field is not finite.
 
     Args:
-        x, y, z: Position in NED (m).
-        vx, vy, vz: Velocity in NED (m/s).
+        x, y, z: Position in the vehicle's NED frame, about its EKF origin (m).
+        vx, vy, vz: Velocity in the vehicle's NED frame (m/s).
         time_s: Station time at which it was received (s).
+        transform: The vehicle's frame in the world.
     """
     values = (x, y, z, vx, vy, vz)
     if not all(math.isfinite(v) for v in values):
         return None
     return Pose(
-        position_enu_m=ned_to_enu([x, y, z]),
-        velocity_enu_mps=ned_to_enu([vx, vy, vz]),
+        position_enu_m=transform.ned_to_world_enu([x, y, z]),
+        velocity_enu_mps=transform.rotate_ned_to_world_enu([vx, vy, vz]),
         time_s=time_s,
         source="mavlink",
     )
+
+
+def geodetic_from_wire(
+    latitude_e7: int, longitude_e7: int, altitude_mm: int
+) -> GeodeticPoint | None:
+    """The place of a GPS_GLOBAL_ORIGIN or HOME_POSITION (1e-7 deg, mm AMSL), or None.
+
+    None for values that are no place on Earth, and for latitude = longitude = 0: a
+    vehicle without an origin may fill the fields with zeros, and no flight starts at
+    0° N 0° E (in the Gulf of Guinea).
+    """
+    if latitude_e7 == 0 and longitude_e7 == 0:
+        return None
+    try:
+        return GeodeticPoint.from_mavlink(latitude_e7, longitude_e7, altitude_mm)
+    except GeodesyError:
+        return None
+
+
+def home_mismatch_m(
+    home: GeodeticPoint,
+    home_local_ned_m: tuple[float, float, float],
+    transform: FrameTransform,
+) -> float:
+    """How far apart (m) HOME_POSITION's two statements of the home put it in the world.
+
+    HOME_POSITION gives the home both as a place (latitude, longitude, altitude) and in
+    the vehicle's NED frame (x, y, z, about its EKF origin). With the right EKF origin
+    both are the same point (measured: within 0.1 m on ArduCopter 4.7 and PX4 1.16 SITL);
+    a large distance means the vehicle's frame has moved since its origin was learnt.
+    Non-finite local fields give infinity.
+    """
+    if not all(math.isfinite(v) for v in home_local_ned_m):
+        return math.inf
+    world = transform.world_origin
+    from_place = geodetic_to_enu(home, world)
+    from_frame = transform.ned_to_world_enu(home_local_ned_m)
+    return float(np.linalg.norm(from_place - from_frame))
 
 
 def estimator_problems(flags: int, autopilot: str = "ardupilot") -> tuple[str, ...]:
@@ -289,7 +347,9 @@ __all__ = [
     "battery_status_voltage",
     "ekf_ready",
     "estimator_problems",
+    "geodetic_from_wire",
     "gps_fix_problem",
+    "home_mismatch_m",
     "landed_from_state",
     "pose_from_local_position_ned",
     "prearm_ok",

@@ -41,6 +41,7 @@ from bridges.base import (
     CommandRejected,
     CommandTimeout,
     FlightMode,
+    FloatArray,
     Pose,
     Setpoint,
     Telemetry,
@@ -54,6 +55,7 @@ from bridges.mavlink.modes import (
     decode_mode,
     px4_split,
 )
+from groundstation.geodesy import FrameTransform, GeodeticPoint, geodetic_to_enu
 
 _log = logging.getLogger(__name__)
 
@@ -84,6 +86,24 @@ MAV_RESULT_NAMES = {
 MODE_ACK_GRACE_S = 0.3
 # MAVLink 2 signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
 _SIGNING_EPOCH_UNIX_S = 1420070400
+MAV_CMD_REQUEST_MESSAGE = 512
+MSG_GPS_GLOBAL_ORIGIN = 49
+MSG_HOME_POSITION = 242
+ORIGIN_REQUEST_PERIOD_S = 1.0
+"""GPS_GLOBAL_ORIGIN / HOME_POSITION are asked for this often while unknown (neither
+autopilot streams them: both send them once when they change, and on request)."""
+ORIGIN_REFRESH_PERIOD_S = 5.0
+"""A known EKF origin is asked for again this often: PX4 moves its frame to any
+SET_GPS_GLOBAL_ORIGIN it gets, from whoever sends it."""
+ORIGIN_SHARE_PERIOD_S = 2.0
+"""SET_GPS_GLOBAL_ORIGIN is resent this often while the vehicle has no origin: ArduCopter
+ignores it until its EKF has initialised (measured: ~4.4 s after boot)."""
+ORIGIN_SETTLE_S = 1.0
+"""After a SET_GPS_GLOBAL_ORIGIN the frame counts as known only from an origin reported
+this long after it: one that crossed it on the wire may be the old one."""
+HOME_MISMATCH_TOLERANCE_M = 1.0
+"""HOME_POSITION's place and local position may disagree by this much (measured: 0.1 m)
+before the learnt EKF origin counts as stale."""
 PARAM_READS_IN_FLIGHT = 8
 """PARAM_REQUEST_READs outstanding at once (ArduPilot queues about 20 requests a link)."""
 
@@ -137,6 +157,16 @@ class MavlinkStats:
     armed_since_s: float | None = None
     """Station time of the first heartbeat of the current armed period (None: disarmed).
     PX4 sets its home again when it arms: a home altitude older than this is stale."""
+    poses_withheld: int = 0
+    """LOCAL_POSITION_NEDs not turned into poses because the frame was not known."""
+    origin_requests: int = 0
+    """REQUEST_MESSAGEs sent for GPS_GLOBAL_ORIGIN and HOME_POSITION."""
+    origins_shared: int = 0
+    """SET_GPS_GLOBAL_ORIGINs sent to give the vehicle the world origin."""
+    frame_mismatches: int = 0
+    """Times HOME_POSITION showed the learnt EKF origin stale (it was dropped, asked again)."""
+    home_mismatch_m: float | None = None
+    """Distance between HOME_POSITION's place and its local position in the world (m)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -256,8 +286,16 @@ class Shutdown:
     pass
 
 
+@dataclass(frozen=True, slots=True)
+class UseWorldFrame:
+    """Report poses in the world ENU frame about ``origin`` from now on."""
+
+    origin: GeodeticPoint
+
+
 Request = (
     CommandRequest
+    | UseWorldFrame
     | StreamSetpoint
     | StopStream
     | SendVision
@@ -365,6 +403,9 @@ class MavlinkLink:
         accept_unsigned: With a key: still let unsigned and wrongly signed messages
             through until an :class:`InstallSigning` confirms the key (a link that is
             about to install it); outgoing messages are signed either way.
+        world_origin: The world origin, or None until a :class:`UseWorldFrame` gives it.
+        share_origin: Give the vehicle the world origin (SET_GPS_GLOBAL_ORIGIN) while it
+            reports none.
 
     Raises:
         BridgeError: If the connection cannot be opened.
@@ -386,6 +427,8 @@ class MavlinkLink:
         signing_key: bytes | None,
         clock: Callable[[], float],
         accept_unsigned: bool = False,
+        world_origin: GeodeticPoint | None = None,
+        share_origin: bool = False,
     ) -> None:
         self.vehicle_id = vehicle_id
         self._target_system = target_system
@@ -456,6 +499,22 @@ class MavlinkLink:
         self._active: _ActiveCommand | None = None
         self._param_reads: list[_ParameterRead] = []
         self._install: _SigningInstall | None = None
+        # The world frame: the vehicle's EKF origin, the world's, and the map between.
+        self._share_origin = share_origin
+        self._world_origin = world_origin
+        self._ekf_origin: GeodeticPoint | None = None
+        self._transform: FrameTransform | None = None
+        self._origin_heard_s = -math.inf  # last GPS_GLOBAL_ORIGIN
+        self._origin_shared_s: float | None = None  # last SET_GPS_GLOBAL_ORIGIN
+        self._first_origin_request_s: float | None = None
+        self._next_origin_request_s = -math.inf
+        self._next_home_request_s = -math.inf
+        self._home_requested_for_arming: float | None = None
+        self._home: GeodeticPoint | None = None
+        self._home_local_ned_m: tuple[float, float, float] | None = None
+        self._home_enu_m: FloatArray | None = None
+        self._home_mismatch_m: float | None = None
+        self._gps_altitude_amsl_m: float | None = None
         self._counts = dict.fromkeys(
             (
                 "messages_received",
@@ -470,6 +529,10 @@ class MavlinkLink:
                 "commands_sent",
                 "commands_retried",
                 "signed_messages",
+                "poses_withheld",
+                "origin_requests",
+                "origins_shared",
+                "frame_mismatches",
             ),
             0,
         )
@@ -558,6 +621,7 @@ class MavlinkLink:
             self._service_heartbeat(now)
             self._service_setpoint(now)
             self._service_command(now)
+            self._service_world_frame(now)
             self._service_parameters(now)
             self._service_install(now)
             self._publish(now, alive=True)
@@ -608,6 +672,8 @@ class MavlinkLink:
                     self._param_reads.append(_ParameterRead(request))
             elif isinstance(request, InstallSigning):
                 self._start_install(request)
+            elif isinstance(request, UseWorldFrame):
+                self._set_world_origin(request.origin)
             elif isinstance(request, SendOrigin):
                 self._send(
                     self._mav.set_gps_global_origin_encode(
@@ -738,8 +804,13 @@ class MavlinkLink:
             active.mode_seen = True
 
     def _on_local_position_ned(self, msg: Any, now: float) -> None:
+        transform = self._transform if self._frame_known() else None
+        if transform is None:
+            # In the vehicle's own frame, which the world's is not known to be: none.
+            self._counts["poses_withheld"] += 1
+            return
         pose = codec.pose_from_local_position_ned(
-            msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, time_s=now
+            msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, time_s=now, transform=transform
         )
         if pose is None:
             self._counts["rejected_messages"] += 1
@@ -775,6 +846,9 @@ class MavlinkLink:
 
     def _on_gps_raw_int(self, msg: Any, now: float) -> None:
         self._gps_problem = codec.gps_fix_problem(int(msg.fix_type), int(msg.satellites_visible))
+        # The ground's altitude, for an origin shared with the vehicle (see _share_origin).
+        fixed = int(msg.fix_type) >= codec.GPS_FIX_3D and math.isfinite(msg.alt)
+        self._gps_altitude_amsl_m = msg.alt / 1000.0 if fixed else None
 
     def _on_ekf_flags(self, msg: Any, now: float) -> None:
         self._ekf_flags = int(msg.flags)
@@ -782,6 +856,49 @@ class MavlinkLink:
     def _on_global_position_int(self, msg: Any, now: float) -> None:
         self._home_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
         self._home_amsl_time_s = now
+
+    def _on_gps_global_origin(self, msg: Any, now: float) -> None:
+        origin = codec.geodetic_from_wire(msg.latitude, msg.longitude, msg.altitude)
+        if origin is None:
+            self._counts["rejected_messages"] += 1
+            return
+        self._origin_heard_s = now
+        if origin != self._ekf_origin:
+            if self._ekf_origin is not None:
+                _log.info("%s: EKF origin %s -> %s", self.vehicle_id, self._ekf_origin, origin)
+            self._ekf_origin = origin
+            self._pose = None  # converted from the old origin
+            self._update_transform()
+            self._next_home_request_s = now  # cross-check the new origin
+
+    def _on_home_position(self, msg: Any, now: float) -> None:
+        home = codec.geodetic_from_wire(msg.latitude, msg.longitude, msg.altitude)
+        if home is None:
+            self._counts["rejected_messages"] += 1
+            return
+        self._home = home
+        self._home_local_ned_m = (float(msg.x), float(msg.y), float(msg.z))
+        self._update_transform()
+        transform = self._transform
+        if transform is None or not self._frame_known():
+            return
+        mismatch = codec.home_mismatch_m(home, self._home_local_ned_m, transform)
+        self._home_mismatch_m = mismatch
+        if mismatch > HOME_MISMATCH_TOLERANCE_M:
+            # The vehicle's frame has moved since its origin was learnt (PX4 takes any
+            # SET_GPS_GLOBAL_ORIGIN): no pose until the origin is learnt again.
+            _log.warning(
+                "%s: HOME_POSITION is %.2f m off in the frame of EKF origin %s: asking again",
+                self.vehicle_id,
+                mismatch,
+                self._ekf_origin,
+            )
+            self._counts["frame_mismatches"] += 1
+            self._ekf_origin = None
+            self._home = None
+            self._pose = None
+            self._update_transform()
+            self._next_origin_request_s = now
 
     def _on_param_value(self, msg: Any, now: float) -> None:
         if not self._param_reads:
@@ -830,6 +947,8 @@ class MavlinkLink:
         "EKF_STATUS_REPORT": _on_ekf_flags,
         "ESTIMATOR_STATUS": _on_ekf_flags,
         "GLOBAL_POSITION_INT": _on_global_position_int,
+        "GPS_GLOBAL_ORIGIN": _on_gps_global_origin,
+        "HOME_POSITION": _on_home_position,
         "COMMAND_ACK": _on_command_ack,
         "PARAM_VALUE": _on_param_value,
     }
@@ -1051,6 +1170,112 @@ class MavlinkLink:
         )
         self._answers.append((install.request.result, None, error))
 
+    # ---- the world frame ------------------------------------------------------------
+
+    def _frame_known(self) -> bool:
+        """Both origins known, and the EKF origin reported after the last one shared."""
+        if self._transform is None:
+            return False
+        shared = self._origin_shared_s
+        return shared is None or self._origin_heard_s >= shared + ORIGIN_SETTLE_S
+
+    def _set_world_origin(self, origin: GeodeticPoint) -> None:
+        if origin == self._world_origin:
+            return
+        self._world_origin = origin
+        self._pose = None  # in the old world frame, if any
+        self._update_transform()
+
+    def _update_transform(self) -> None:
+        ekf, world = self._ekf_origin, self._world_origin
+        if ekf is None or world is None:
+            self._transform = None
+        else:
+            old = self._transform
+            if old is None or old.ekf_origin != ekf or old.world_origin != world:
+                self._transform = FrameTransform(ekf, world)
+        home = self._home
+        self._home_enu_m = None if home is None or world is None else geodetic_to_enu(home, world)
+
+    def _service_world_frame(self, now: float) -> None:
+        """Ask for the EKF origin and the home until known (and the origin again now and
+        then, the home after each arming), and share the world origin where allowed."""
+        active = self._active
+        if active is not None and active.request.command == MAV_CMD_REQUEST_MESSAGE:
+            return  # its COMMAND_ACK could not be told from ours
+        if now >= self._next_origin_request_s:
+            self._request_message(MSG_GPS_GLOBAL_ORIGIN)
+            if self._first_origin_request_s is None:
+                self._first_origin_request_s = now
+            known = self._frame_known()
+            self._next_origin_request_s = now + (
+                ORIGIN_REFRESH_PERIOD_S if known else ORIGIN_REQUEST_PERIOD_S
+            )
+        armed_since = self._armed_since_s
+        if armed_since is not None and self._home_requested_for_arming != armed_since:
+            # Both autopilots set the home again when they arm.
+            self._home_requested_for_arming = armed_since
+            self._next_home_request_s = min(self._next_home_request_s, now + 1.0)
+        if now >= self._next_home_request_s and self._ekf_origin is not None:
+            self._request_message(MSG_HOME_POSITION)
+            self._next_home_request_s = (
+                math.inf if self._home is not None else now + ORIGIN_REQUEST_PERIOD_S
+            )
+        self._share_world_origin(now)
+
+    def _share_world_origin(self, now: float) -> None:
+        world = self._world_origin
+        first = self._first_origin_request_s
+        if (
+            not self._share_origin
+            or world is None
+            or self._ekf_origin is not None
+            or first is None
+            or now - first < ORIGIN_REQUEST_PERIOD_S  # it has had time to say it has one
+        ):
+            return
+        last = self._origin_shared_s
+        if last is not None and now - last < ORIGIN_SHARE_PERIOD_S:
+            return
+        # ArduCopter takes the given altitude for that of its local z = 0, which stays
+        # where its barometer started (measured): give it the ground's altitude from its
+        # GPS if it has a fix, so that the frame it reports is the frame it flies in.
+        altitude = self._gps_altitude_amsl_m
+        shared = GeodeticPoint(
+            world.latitude_deg,
+            world.longitude_deg,
+            world.altitude_amsl_m if altitude is None else altitude,
+        )
+        latitude_e7, longitude_e7, altitude_mm = shared.to_mavlink()
+        self._send(
+            self._mav.set_gps_global_origin_encode(
+                self._target_system, latitude_e7, longitude_e7, altitude_mm, int(time.time() * 1e6)
+            )
+        )
+        self._counts["origins_shared"] += 1
+        self._origin_shared_s = now
+        self._next_origin_request_s = min(self._next_origin_request_s, now + ORIGIN_SETTLE_S)
+
+    def _request_message(self, message_id: int) -> None:
+        """A REQUEST_MESSAGE of our own, outside the command queue: nobody waits for it,
+        and it is sent again until the message comes (its ACK is not looked at)."""
+        self._send(
+            self._mav.command_long_encode(
+                self._target_system,
+                self._target_component,
+                MAV_CMD_REQUEST_MESSAGE,
+                0,
+                float(message_id),
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            )
+        )
+        self._counts["origin_requests"] += 1
+
     # ---- periodic sends ----------------------------------------------------------
 
     def _send(self, msg: Any, *, unsigned: bool = False) -> None:
@@ -1084,7 +1309,7 @@ class MavlinkLink:
 
     def _start_or_update_stream(self, setpoint: Setpoint, now: float) -> None:
         try:
-            wire = codec.setpoint_to_wire(setpoint)
+            wire = codec.setpoint_to_wire(setpoint, self._transform)
         except ValueError as e:  # the bridge checked already; never put it on the wire
             self._counts["rejected_messages"] += 1
             _log.error("%s: setpoint dropped: %s", self.vehicle_id, e)
@@ -1162,7 +1387,13 @@ class MavlinkLink:
             self._ekf_flags is None or not self._ekf_flags & codec.EKF_POS_HORIZ_ABS
         ):
             out.append(self._gps_problem)
-        if self._pose is None:
+        if self._ekf_origin is None:
+            out.append("no EKF origin (GPS_GLOBAL_ORIGIN)")
+        elif self._world_origin is None:
+            out.append("world origin not known yet")
+        elif not self._frame_known():
+            out.append("EKF origin just changed: waiting for it to settle")
+        elif self._pose is None:
             out.append("no LOCAL_POSITION_NED yet")
         return tuple(out)
 
@@ -1192,6 +1423,9 @@ class MavlinkLink:
             time_s=now,
             not_ready=self._not_ready(estimator),
             taking_off=self._taking_off(),
+            frame_known=self._frame_known(),
+            ekf_origin=self._ekf_origin,
+            home_enu_m=self._home_enu_m,
         )
         stats = MavlinkStats(
             **self._counts,
@@ -1201,6 +1435,7 @@ class MavlinkLink:
             home_altitude_amsl_m=self._home_amsl_m,
             home_altitude_time_s=self._home_amsl_time_s,
             armed_since_s=self._armed_since_s,
+            home_mismatch_m=self._home_mismatch_m,
             time_s=now,
         )
         return LinkSnapshot(telemetry, stats, alive)
@@ -1232,6 +1467,7 @@ __all__ = [
     "SendVision",
     "StopStream",
     "StreamSetpoint",
+    "UseWorldFrame",
     "VerifyArmed",
     "VerifyMode",
 ]

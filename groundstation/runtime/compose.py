@@ -9,6 +9,7 @@ from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Literal, cast
 
 from bridges.base import BridgeError, VehicleBridge
+from groundstation.geodesy import DEFAULT_WORLD_ORIGIN, GeodeticPoint, origin_placing
 from groundstation.missions import Mission
 
 if TYPE_CHECKING:
@@ -20,11 +21,43 @@ def obstacle_body_id(body: str) -> str:
     return f"obstacle:{body}"
 
 
+def known_world_origin(mission: Mission) -> GeodeticPoint | None:
+    """The world origin the mission fixes before anything connects: its ``origin_lla``;
+    under mocap that or :data:`DEFAULT_WORLD_ORIGIN` (the mocap frame is the world, the
+    origin only what vehicles without one are given). None: an anchor vehicle sets it."""
+    if mission.world.origin is not None:
+        return mission.world.origin
+    if mission.settings.pose_source == "mocap":
+        return DEFAULT_WORLD_ORIGIN
+    return None
+
+
+def world_origin_from_anchor(mission: Mission, anchor_ekf_origin: GeodeticPoint) -> GeodeticPoint:
+    """The world origin that puts the anchor vehicle's EKF origin at its ``start_m`` (and
+    z = 0 at that origin's altitude).
+
+    Raises:
+        ValueError: The mission has no anchor vehicle.
+    """
+    anchor = mission.world.anchor
+    spec = next((v for v in mission.vehicles if v.vehicle_id == anchor), None)
+    if spec is None:
+        raise ValueError(f"mission {mission.settings.name!r} has no anchor vehicle")
+    x, y = (float(c) for c in spec.start_enu_m)
+    return origin_placing(anchor_ekf_origin, [x, y, 0.0])
+
+
 def make_bridges(
     mission: Mission, *, clock: Callable[[], float] = time.monotonic
 ) -> dict[str, VehicleBridge]:
-    """One unconnected bridge per mission vehicle, keyed by vehicle id."""
+    """One unconnected bridge per mission vehicle, keyed by vehicle id.
+
+    MAVLink bridges get the world origin when the mission fixes it
+    (:func:`known_world_origin`); with an anchor vehicle the station gives it to them
+    once the anchor has reported its EKF origin.
+    """
     out: dict[str, VehicleBridge] = {}
+    world_origin = known_world_origin(mission)
     link_timeout = min(mission.interlocks.link_timeout_s, 1.5)
     for spec in mission.vehicles:
         if spec.bridge == "mavlink":
@@ -41,6 +74,8 @@ def make_bridges(
                 signing_key=mission.signing_key,
                 install_signing=mission.signing_install,
                 clock=clock,
+                world_origin=world_origin,
+                share_origin=mission.world.share_origin,
             )
         elif spec.bridge == "crazyflie":
             from bridges.crazyflie.bridge import CrazyflieBridge  # cflib only when needed
@@ -112,4 +147,10 @@ def make_pose_source(
     )
 
 
-__all__ = ["make_bridges", "make_pose_source", "obstacle_body_id"]
+__all__ = [
+    "known_world_origin",
+    "make_bridges",
+    "make_pose_source",
+    "obstacle_body_id",
+    "world_origin_from_anchor",
+]

@@ -43,6 +43,7 @@ from bridges.base import (
     SetpointKind,
     Telemetry,
     VehicleBridge,
+    WorldFrameBridge,
 )
 from groundstation.control.graph import edges as graph_edges
 from groundstation.control.metrics import (
@@ -54,8 +55,13 @@ from groundstation.control.metrics import (
 from groundstation.control.model import admm_adjustments
 from groundstation.control.types import ControlStats, FloatArray, Obstacle, Reference, StepRecord
 from groundstation.errors import GroundStationError
+from groundstation.geodesy import GeodeticPoint
 from groundstation.missions import ACTIONS, Mission, ReferencePlan
-from groundstation.runtime.compose import obstacle_body_id
+from groundstation.runtime.compose import (
+    known_world_origin,
+    obstacle_body_id,
+    world_origin_from_anchor,
+)
 from groundstation.runtime.logsink import LogSink
 from groundstation.runtime.shards import controller_processes
 from groundstation.runtime.snapshot import StationSnapshot, VehicleSnapshot
@@ -409,6 +415,8 @@ class Station:
         """Set when the mission step of that name starts (tests and the TUI wait on them)."""
         self._last_step: FlockStepResult | None = None
         self._operator_lock = threading.Lock()
+        self.world_origin: GeodeticPoint | None = None
+        """The world origin every bridge was given (None until it is known)."""
         self._altitude_m = mission.takeoff_altitude_m
 
     # ------------------------------------------------------------------ public
@@ -654,16 +662,79 @@ class Station:
         for v in self._vehicles:
             v.status = Status.CONNECTED
         self._progress(f"connected to {len(self._vehicles)} vehicles")
+        self._establish_world_frame(None)
+
+    def _establish_world_frame(self, timeout_s: float | None) -> None:
+        """Give every bridge that converts from a frame of its vehicle's own
+        (:class:`WorldFrameBridge`) the world origin: the mission's, or the one that puts
+        the anchor vehicle's EKF origin at its ``start_m``, once the anchor reports it.
+
+        Args:
+            timeout_s: How long to wait for the anchor's EKF origin; None: do not wait
+                (it is established later if the anchor has not reported it yet).
+
+        Raises:
+            MissionAborted: The anchor reported no EKF origin within ``timeout_s``.
+        """
+        if self.world_origin is not None:
+            return
+        origin = known_world_origin(self.mission)
+        anchor = self.mission.world.anchor
+        if origin is None and anchor is not None:
+            bridge = self._by_id[anchor].bridge
+            start = self._clock()
+            deadline = start + (timeout_s or 0.0)
+            last_line = start
+            ekf_origin = bridge.telemetry().ekf_origin
+            while ekf_origin is None and timeout_s is not None:
+                now = self._clock()
+                if now >= deadline or self.stop_requested.is_set():
+                    raise MissionAborted(
+                        f"no world frame: {anchor}, whose EKF origin anchors it ([world] "
+                        f"anchor), reported none (GPS_GLOBAL_ORIGIN) within {timeout_s:g} s"
+                    )
+                if now - last_line >= self._progress_s:
+                    last_line = now
+                    self._progress(
+                        f"waiting for {anchor}'s EKF origin to place the world frame "
+                        f"({now - start:.0f} s of {timeout_s:g} s)"
+                    )
+                self.stop_requested.wait(0.05)  # telemetry is published every <= 50 ms
+                ekf_origin = bridge.telemetry().ekf_origin
+            if ekf_origin is None:
+                return
+            origin = world_origin_from_anchor(self.mission, ekf_origin)
+            spec = self.mission.vehicles[self._by_id[anchor].index]
+            self._mission_event(
+                f"world origin {origin}: {anchor}'s EKF origin {ekf_origin} at its start "
+                f"({spec.start_enu_m[0]:g}, {spec.start_enu_m[1]:g}) m"
+            )
+        elif origin is not None:
+            self._mission_event(f"world origin {origin}")
+        if origin is None:
+            return  # no vehicle reports about an origin of its own
+        self.world_origin = origin
+        for v in self._vehicles:
+            if isinstance(v.bridge, WorldFrameBridge):
+                v.bridge.use_world_frame(origin)
 
     def _prearm(self) -> None:
         timeout = self.mission.settings.ready_timeout_s
-        failures = self._wait_ready(timeout)
+        start = self._clock()
+        self._establish_world_frame(timeout)
+        remaining = max(0.0, start + timeout - self._clock())
+        failures = self._wait_ready(remaining)
         if failures:
             raise MissionAborted("not ready: " + ", ".join(f"{v.vid} ({e})" for v, e in failures))
         self._wait_for_poses(timeout)
         parameter_problems = self._check_parameters()
         now = self._clock()
-        problems = self.supervisor.prearm(now, self._views(now))
+        problems = self.supervisor.prearm(
+            now,
+            self._views(now),
+            starts_enu_m={spec.vehicle_id: spec.start_enu_m for spec in self.mission.vehicles},
+            start_tolerance_m=self.mission.world.start_tolerance_m,
+        )
         problems = parameter_problems + problems
         if problems:
             raise MissionAborted("pre-arm checks failed: " + "; ".join(problems))
@@ -742,6 +813,7 @@ class Station:
             self.stop_requested.wait(0.05)  # mocap frames come at ~100 Hz
 
     def _arm(self) -> None:
+        self._establish_world_frame(self.mission.settings.ready_timeout_s)  # if no prearm
         timeout = self.mission.settings.command_timeout_s
 
         def arm(v: _Vehicle) -> None:

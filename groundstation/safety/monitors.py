@@ -291,6 +291,30 @@ def _fmt_position(p: FloatArray) -> str:
     return f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m"
 
 
+def _frame_problem(vehicle_id: str, tel: Telemetry, start: FloatArray | None) -> str:
+    why = (
+        "no EKF origin reported yet (GPS_GLOBAL_ORIGIN)"
+        if tel.ekf_origin is None
+        else f"EKF origin {tel.ekf_origin}, but no world origin"
+    )
+    expected = (
+        "" if start is None else f"; the mission expects it at ({start[0]:.2f}, {start[1]:.2f}) m"
+    )
+    return f"{vehicle_id}: where it is in the world frame is not known: {why}{expected}"
+
+
+def _start_problem(position_enu_m: FloatArray, start: FloatArray, tolerance_m: float) -> str | None:
+    offset = float(np.hypot(position_enu_m[0] - start[0], position_enu_m[1] - start[1]))
+    if offset <= tolerance_m:
+        return None
+    return (
+        f"at ({position_enu_m[0]:.2f}, {position_enu_m[1]:.2f}) m in the world frame, "
+        f"{offset:.2f} m from where the mission expects it ({start[0]:.2f}, {start[1]:.2f}) m "
+        f"(start_tolerance_m = {tolerance_m:g} m): it stands elsewhere, or its EKF origin "
+        "is not where the world frame assumes"
+    )
+
+
 def pose_finite(pose: Pose) -> bool:
     """Whether a pose's position, velocity and time are all finite."""
     return bool(
@@ -711,19 +735,27 @@ class SafetySupervisor:
         views: Mapping[str, VehicleView],
         *,
         max_pose_age_s: float | None = None,
+        starts_enu_m: Mapping[str, FloatArray] | None = None,
+        start_tolerance_m: float = math.inf,
     ) -> list[str]:
         """Problems that forbid arming the flock; an empty list means ready.
 
-        One string per problem, naming the vehicle(s): no telemetry, link not ok, no or
-        old (or non-finite) pose, outside the fence horizontally or above its ceiling
-        (a vehicle on the ground may be below the floor), battery below the low
-        threshold, an interlock already latched, two vehicles closer than
-        ``min_separation_m``. New problems are also recorded as ``prearm`` events.
+        One string per problem, naming the vehicle(s): no telemetry, link not ok, its
+        place in the world frame not known yet (a MAVLink vehicle without an EKF origin),
+        no or old (or non-finite) pose, farther than ``start_tolerance_m`` from where
+        the mission expects it (horizontally: a vehicle that booted somewhere else, or a
+        wrong world frame), outside the fence horizontally or above its ceiling (a
+        vehicle on the ground may be below the floor), battery below the low threshold,
+        an interlock already latched, two vehicles closer than ``min_separation_m``.
+        New problems are also recorded as ``prearm`` events.
 
         Args:
             now_s: Station monotonic time, s.
             views: Vehicle id -> its view.
             max_pose_age_s: Oldest acceptable pose, s (default ``pose_timeout_s``).
+            starts_enu_m: Vehicle id -> (2,) where the mission expects it (world xy, m);
+                vehicles not in it are not checked.
+            start_tolerance_m: Largest horizontal distance from there, m.
         """
         self._check_time(now_s)
         cfg = self._config
@@ -740,10 +772,17 @@ class SafetySupervisor:
             link = self._link_problem(now_s, tel)
             if link is not None:
                 problems.append((vehicle_id, "link", f"{vehicle_id}: link not ok: {link}"))
+            start = None if starts_enu_m is None else starts_enu_m.get(vehicle_id)
             pose_problem = self._pose_problem(now_s, tel.pose, max_age, "max")
-            if pose_problem is not None:
+            if not tel.frame_known:
+                problems.append((vehicle_id, "frame", _frame_problem(vehicle_id, tel, start)))
+            elif pose_problem is not None:
                 problems.append((vehicle_id, "pose", f"{vehicle_id}: {pose_problem}"))
-            elif self._fence is not None and tel.pose is not None:
+            elif start is not None and tel.pose is not None:
+                text = _start_problem(tel.pose.position_enu_m, start, start_tolerance_m)
+                if text is not None:
+                    problems.append((vehicle_id, "start", f"{vehicle_id}: {text}"))
+            if pose_problem is None and self._fence is not None and tel.pose is not None:
                 text = self._prearm_fence_problem(tel.pose.position_enu_m)
                 if text is not None:
                     problems.append((vehicle_id, "fence", f"{vehicle_id}: {text}"))

@@ -8,6 +8,11 @@ flock's v̄ and ū. Before arming, the station reads them from every vehicle, re
 warns where one contradicts the flock, and refuses a vehicle that differs from what the
 mission requires (``[parameters.ardupilot]`` / ``[parameters.px4]``).
 
+The station reads and refuses; it does not set parameters. They live on in the vehicle
+(saved in its storage) after the flight, for whoever flies it next and with whatever
+ground station: a change there belongs to the operator's own tool, and the refusal names
+the vehicle, the parameter, its value and what the mission wants.
+
 Everything here is pure except :func:`read_report`, which makes one call to a
 :class:`PreflightSource` (a MAVLink bridge) and turns its failure into a value.
 Values are in the autopilot's own units (ArduPilot's cm/s, cdeg); reports convert them

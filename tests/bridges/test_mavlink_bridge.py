@@ -39,6 +39,7 @@ from bridges.base import (
 )
 from bridges.mavlink import MavlinkBridge
 from bridges.mavlink.modes import px4_custom_mode
+from groundstation.geodesy import DEFAULT_WORLD_ORIGIN, GeodeticPoint
 
 GUIDED, LAND, BRAKE, STABILIZE = 4, 9, 17, 0
 MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4 = 3, 12
@@ -65,6 +66,10 @@ class FakeVehicle:
         signing_key: Sign outgoing, and verify incoming, with this key.
         autopilot: HEARTBEAT.autopilot value (ArduPilot or PX4); for PX4, DO_SET_MODE is
             decoded as main/sub mode.
+        origin: Its EKF origin, sent as GPS_GLOBAL_ORIGIN when asked for with
+            REQUEST_MESSAGE (None: it has none, and answers the request with nothing, as
+            ArduCopter does). The default is the world origin of :func:`make_bridge`, so
+            that its local frame is the world frame.
     """
 
     def __init__(
@@ -75,7 +80,9 @@ class FakeVehicle:
         heartbeat_hz: float = 20.0,
         signing_key: bytes | None = None,
         autopilot: int = MAV_AUTOPILOT_ARDUPILOTMEGA,
+        origin: GeodeticPoint | None = DEFAULT_WORLD_ORIGIN,
     ) -> None:
+        self.origin = origin
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.005)
@@ -195,6 +202,14 @@ class FakeVehicle:
             if self.heartbeat_on_change:
                 self.heartbeat()
         self.send(self.tx.command_ack_encode(msg.command, result, 0, 0, 255, 190))
+        if result == ACCEPTED and msg.command == 512 and int(msg.param1) == 49:
+            self.send_origin()
+
+    def send_origin(self) -> None:
+        """GPS_GLOBAL_ORIGIN with :attr:`origin` (nothing if it is None)."""
+        origin = self.origin
+        if origin is not None:
+            self.send(self.tx.gps_global_origin_encode(*origin.to_mavlink(), 0))
 
     def messages(self, mtype: str) -> list[tuple[float, Any, bytes]]:
         with self.lock:
@@ -223,6 +238,7 @@ def make_bridge(fake: FakeVehicle, **overrides: Any) -> MavlinkBridge:
         "command_retries": 3,
         "mode_settle_s": 0.2,
         "link_timeout_s": 0.5,
+        "world_origin": DEFAULT_WORLD_ORIGIN,
     }
     options.update(overrides)
     return MavlinkBridge("v1", f"udpout:127.0.0.1:{fake.port}", **options)
@@ -917,6 +933,8 @@ def sitl(*args: str) -> Iterator[Sitl]:
 
 @contextmanager
 def sitl_bridge(process: Sitl, sysid: int, **options: Any) -> Iterator[MavlinkBridge]:
+    # The world frame is the simulator's: its positions are about DEFAULT_WORLD_ORIGIN.
+    options.setdefault("world_origin", DEFAULT_WORLD_ORIGIN)
     b = MavlinkBridge(
         f"sitl{sysid}",
         process.addresses[sysid],

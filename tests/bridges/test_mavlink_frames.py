@@ -20,6 +20,13 @@ from bridges.mavlink.frames import (
     yaw_ned_to_enu,
 )
 from bridges.mavlink.modes import decode_mode, mode_request, px4_custom_mode, px4_split
+from groundstation.geodesy import (
+    DEFAULT_WORLD_ORIGIN,
+    FrameTransform,
+    GeodeticPoint,
+    enu_to_geodetic,
+    geodetic_to_enu,
+)
 
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
 angles = st.floats(min_value=-50.0, max_value=50.0, allow_nan=False, allow_infinity=False)
@@ -189,12 +196,77 @@ def test_unsendable_setpoints_raise(
 
 
 def test_local_position_ned_becomes_an_enu_pose() -> None:
-    pose = codec.pose_from_local_position_ned(1.0, 2.0, -3.0, 0.1, 0.2, -0.3, time_s=7.0)
+    same = FrameTransform(DEFAULT_WORLD_ORIGIN, DEFAULT_WORLD_ORIGIN)
+    pose = codec.pose_from_local_position_ned(
+        1.0, 2.0, -3.0, 0.1, 0.2, -0.3, time_s=7.0, transform=same
+    )
     assert pose is not None
-    np.testing.assert_array_equal(pose.position_enu_m, [2.0, 1.0, 3.0])
-    np.testing.assert_allclose(pose.velocity_enu_mps, [0.2, 0.1, 0.3])
+    np.testing.assert_allclose(pose.position_enu_m, [2.0, 1.0, 3.0], atol=1e-9)
+    np.testing.assert_allclose(pose.velocity_enu_mps, [0.2, 0.1, 0.3], atol=1e-12)
     assert pose.time_s == 7.0
     assert pose.source == "mavlink"
+
+
+def test_local_position_ned_is_about_the_vehicles_own_origin() -> None:
+    # An EKF origin 9.08 m east of the world origin: (0, 0, 0) of the vehicle is there.
+    ekf = enu_to_geodetic([9.08, 0.0, 0.0], DEFAULT_WORLD_ORIGIN)
+    transform = FrameTransform(ekf, DEFAULT_WORLD_ORIGIN)
+    pose = codec.pose_from_local_position_ned(
+        1.0, 0.0, -2.0, 0.0, 1.0, 0.0, time_s=0.0, transform=transform
+    )
+    assert pose is not None
+    np.testing.assert_allclose(pose.position_enu_m, [9.08, 1.0, 2.0], atol=1e-5)
+    np.testing.assert_allclose(pose.velocity_enu_mps, [1.0, 0.0, 0.0], atol=1e-5)
+
+
+def test_setpoints_are_rotated_into_the_vehicles_own_north() -> None:
+    # One degree of longitude east at -35.4°: the vehicle's north is turned by
+    # δ = Δλ sin φ ≈ -0.58° about up (counter-clockwise positive) against the world's, so
+    # the world's north lies at a bearing of δ (clockwise positive) in the vehicle's NED.
+    ekf = GeodeticPoint(
+        DEFAULT_WORLD_ORIGIN.latitude_deg,
+        DEFAULT_WORLD_ORIGIN.longitude_deg + 1.0,
+        DEFAULT_WORLD_ORIGIN.altitude_amsl_m,
+    )
+    transform = FrameTransform(ekf, DEFAULT_WORLD_ORIGIN)
+    setpoint = Setpoint(
+        SetpointKind.VELOCITY_ACCEL, np.array([0.0, 1.0, 0.0]), np.array([1.0, 0, 0])
+    )
+    plain = codec.setpoint_to_wire(setpoint)
+    turned = codec.setpoint_to_wire(setpoint, transform)
+    assert plain.velocity_ned_mps == pytest.approx((1.0, 0.0, 0.0))
+    north, east, _ = turned.velocity_ned_mps
+    angle_deg = math.degrees(math.atan2(east, north))
+    expected = math.sin(math.radians(DEFAULT_WORLD_ORIGIN.latitude_deg))  # degrees
+    assert angle_deg == pytest.approx(expected, abs=0.01)
+    assert math.hypot(north, east) == pytest.approx(1.0, abs=1e-3)
+    np.testing.assert_allclose(
+        turned.accel_ned_mps2, transform.rotate_world_enu_to_ned([1.0, 0.0, 0.0]), atol=1e-12
+    )
+
+
+def test_a_home_position_agrees_with_its_own_origin() -> None:
+    ekf = enu_to_geodetic([20.0, 0.0, 0.0], DEFAULT_WORLD_ORIGIN)
+    transform = FrameTransform(ekf, DEFAULT_WORLD_ORIGIN)
+    home = enu_to_geodetic([5.0, 3.0, 0.0], DEFAULT_WORLD_ORIGIN)
+    local = tuple(
+        float(c) for c in transform.world_enu_to_ned(geodetic_to_enu(home, DEFAULT_WORLD_ORIGIN))
+    )
+    assert codec.home_mismatch_m(home, local, transform) == pytest.approx(0.0, abs=1e-6)
+    shifted = (local[0] + 3.0, local[1] + 4.0, local[2])
+    assert codec.home_mismatch_m(home, shifted, transform) == pytest.approx(5.0, abs=1e-6)
+    assert codec.home_mismatch_m(home, (math.nan, 0.0, 0.0), transform) == math.inf
+
+
+def test_geodetic_wire_fields() -> None:
+    assert codec.geodetic_from_wire(0, 0, 0) is None  # "no origin"
+    assert codec.geodetic_from_wire(950_000_000, 0, 0) is None  # 95°: no place
+    point = codec.geodetic_from_wire(-353632610, 1491652299, 584090)
+    assert point is not None
+    assert (point.latitude_deg, point.longitude_deg, point.altitude_amsl_m) == pytest.approx(
+        (-35.363261, 149.1652299, 584.09), abs=1e-9
+    )
+    assert point.to_mavlink() == (-353632610, 1491652299, 584090)
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
@@ -202,7 +274,8 @@ def test_local_position_ned_becomes_an_enu_pose() -> None:
 def test_non_finite_local_position_is_rejected(bad: float, index: int) -> None:
     fields = [1.0, 2.0, 3.0, 0.0, 0.0, 0.0]
     fields[index] = bad
-    assert codec.pose_from_local_position_ned(*fields, time_s=0.0) is None
+    same = FrameTransform(DEFAULT_WORLD_ORIGIN, DEFAULT_WORLD_ORIGIN)
+    assert codec.pose_from_local_position_ned(*fields, time_s=0.0, transform=same) is None
 
 
 def test_vision_fields_are_ned_with_yaw() -> None:
