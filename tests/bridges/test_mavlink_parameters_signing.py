@@ -241,3 +241,23 @@ def test_a_link_that_still_obeys_unsigned_commands_is_reported() -> None:
 def test_install_signing_needs_a_key() -> None:
     with pytest.raises(ValueError, match="install_signing needs a signing_key"):
         MavlinkBridge("v1", "udpout:127.0.0.1:1", target_system=1, install_signing=True)
+
+
+def test_px4_integers_are_read_bytewise_as_px4_sends_them() -> None:
+    config = VehicleConfig(sysid=1, ready_after_s=0.0, autopilot="px4")
+    names = ["COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_DL_LOSS_T", "MPC_XY_VEL_MAX"]
+    with SimFleet([config], base_port=0) as fleet:
+        with _bridge(fleet, autopilot="px4") as px4:
+            px4.connect(5.0)
+            values = px4.read_parameters(names, 5.0)
+        # The same bytes read as ArduPilot encodes them: the integer 10 as a float.
+        with _bridge(fleet, autopilot="ardupilot") as cast:
+            cast.connect(5.0)
+            misread = cast.read_parameters(["COM_DL_LOSS_T"], 5.0)
+    assert values == {
+        "COM_OF_LOSS_T": 1.0,
+        "COM_OBL_RC_ACT": 0.0,
+        "COM_DL_LOSS_T": 10.0,
+        "MPC_XY_VEL_MAX": 12.0,
+    }
+    assert 0.0 < misread["COM_DL_LOSS_T"] < 1e-40

@@ -123,3 +123,25 @@ def test_a_mission_that_installs_its_key_flies_signed_and_unsigned_commands_are_
         finally:
             unsigned.close()
             signed.close()
+
+
+def test_px4_vehicles_are_refused_for_their_offboard_loss_action(lines: list[str]) -> None:
+    data = mission_data("sitl-4.toml")
+    for v in data["vehicles"]:
+        v["autopilot"] = "px4"
+    data["parameters"] = {
+        "ardupilot": {"FS_GCS_ENABLE": 5},  # no ArduPilot vehicle: not asked
+        "px4": {"COM_OBL_RC_ACT": {"one_of": [4, 5]}, "COM_OF_LOSS_T": {"max": 1.0}},
+    }
+    mission = make_mission(data)
+    with sitl(mission):
+        _, summary = fly(mission, progress=lines.append)
+    assert not summary.completed
+    for v in ("v1", "v2", "v3", "v4"):
+        assert (
+            f"{v}: COM_OBL_RC_ACT is 0 (Position mode); the mission wants one of 4, 5"
+            in summary.reason
+        )
+    assert "FS_GCS_ENABLE" not in summary.reason and "COM_OF_LOSS_T" not in summary.reason
+    (report,) = [line for line in lines if "(px4) parameters:" in line]
+    assert "COM_DL_LOSS_T 10 s" in report and "MPC_XY_VEL_MAX 12 m/s" in report
