@@ -752,14 +752,18 @@ class Station:
             if not pending:
                 break
             waiting = sorted((futures[f] for f in pending), key=lambda v: v.index)
-            lacking = []
+            lacking: dict[str, list[str]] = {}  # what is missing -> who lacks it
             for v in waiting:
                 tel = v.bridge.telemetry()
                 what = ", ".join(tel.not_ready) if tel.not_ready else "a fresh pose"
-                lacking.append(f"{v.vid} lacks {what}")
+                lacking.setdefault(what, []).append(v.vid)
             self._progress(
                 f"waiting for {len(waiting)} of {len(self._vehicles)} vehicles to be ready "
-                f"({self._clock() - start:.0f} s of {timeout_s:g} s): " + "; ".join(lacking)
+                f"({self._clock() - start:.0f} s of {timeout_s:.0f} s): "
+                + "; ".join(
+                    f"{', '.join(vids)} {'lacks' if len(vids) == 1 else 'lack'} {what}"
+                    for what, vids in lacking.items()
+                )
             )
         failures: list[tuple[_Vehicle, Exception]] = []
         for fut, v in futures.items():
@@ -933,9 +937,8 @@ class Station:
     def _home_z(self, v: _Vehicle, tel: Telemetry) -> float:
         """World z of ``v``'s home (m): its autopilot's HOME_POSITION where the bridge
         reports it, else the ground it stood on at takeoff, else 0."""
-        home = getattr(tel, "home_enu_m", None)  # a bridge that reports its home
-        if home is not None:
-            return float(home[2])
+        if tel.home_enu_m is not None:
+            return float(tel.home_enu_m[2])
         return 0.0 if v.ground_z is None else v.ground_z
 
     def _flock(self, duration_s: float) -> None:

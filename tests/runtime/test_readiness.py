@@ -33,9 +33,11 @@ def test_the_wait_for_the_estimators_says_what_each_vehicle_lacks(lines: list[st
     assert waiting, lines
     first = waiting[0]
     assert first.group(1) == "4" and first.group(3) == "30"
-    lacking = dict(part.split(" lacks ", 1) for part in first.group(4).split("; "))
-    assert sorted(lacking) == ["v1", "v2", "v3", "v4"]
-    for what in lacking.values():
+    # Vehicles that lack the same are named together: "v1, v2 lack ...; v3 lacks ...".
+    lacking = [re.split(r" lacks? ", part, maxsplit=1) for part in first.group(4).split("; ")]
+    named = sorted(vid for who, _ in lacking for vid in who.split(", "))
+    assert named == ["v1", "v2", "v3", "v4"]
+    for _, what in lacking:
         assert "EKF: no absolute horizontal position" in what, first[0]
         assert "EKF: constant-position mode (no position aiding)" in what
         assert "GPS: no fix" in what  # without a position, the GPS says why
