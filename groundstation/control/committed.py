@@ -52,7 +52,7 @@ import numpy as np
 from groundstation.control.geometry import inscribed_polytope
 from groundstation.control.model import DoubleIntegrator
 from groundstation.control.params import FlockParams
-from groundstation.control.problem import QpMatrices, RowKind, _relaxed_bounds
+from groundstation.control.problem import QpMatrices, RowKind
 from groundstation.control.solver import Backend, flock_workspace
 from groundstation.control.types import FloatArray, frozen_array
 
@@ -71,6 +71,8 @@ first input is safe, the weight :data:`FIRST_INPUT_WEIGHT` moves it by ~1e-4 m/s
 _DAQP_EQUALITY = 5  # DAQP's sense flag of an equality row
 _INFINITY = 1e30
 _PRIMAL_TOL = 1e-7  # m: rows (distances, speeds) hold to this
+_PRUNE_MARGIN_M = 1e-3  # rows kept a little beyond the deviation bound
+_PLAN_TOLERANCE_M = 1e-6  # a shifted commitment within this of a row meets it
 
 
 def safety_range_m(flock: FlockParams) -> float:
@@ -263,6 +265,27 @@ class SafetyFilter:
         )
         return weights, np.vstack([speed_rows, input_rows]), upper, speed_x0, kinds
 
+    @cached_property
+    def _constant(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(Hessian, p(H)'s row block, [p(H) rows; polygon rows], deviation bound (H,)).
+
+        The deviation bound D(t) = ū (t T_s)² is how far two plans from the same state
+        with inputs inside ū can be apart at t (Γ_q(t, s) = (t − s − ½) T_s² I): a row
+        whose shifted commitment clears it by more than that binds no plan, and is left
+        out (an exact pruning).
+        """
+        f, h = self._flock, self._flock.horizon
+        weights, poly_rows, _, _, _ = self._fixed
+        gamma_p = self._maps[3]
+        a_eq = gamma_p[h - 1]
+        t = f.sample_time_s * np.arange(1, h + 1)
+        return (
+            np.diag(2.0 * weights),
+            a_eq,
+            np.vstack([a_eq, poly_rows]),
+            f.max_accel_mps2 * t * t,
+        )
+
     def build(
         self,
         x0: FloatArray,
@@ -276,7 +299,8 @@ class SafetyFilter:
 
         The equality rows are the rest at the end, p(H) = 0. Rows the warm inputs miss
         from ``x0`` (by more than solver tolerance) are relaxed to what they achieve,
-        with a soft row for the full distance (``QpMatrices.soft``).
+        with a soft row for the full distance (``QpMatrices.soft``). Coupling rows that
+        no plan can violate (see :attr:`_constant`) are left out.
 
         Args:
             x0: (2m,) measured state.
@@ -288,11 +312,10 @@ class SafetyFilter:
         """
         h, m = self._flock.horizon, self._flock.dim
         weights, poly_rows, poly_upper, speed_x0, poly_kinds = self._fixed
-        _, _, gamma_q, gamma_p, phi_q, phi_p = self._maps
-        hessian = np.diag(2.0 * weights)
+        hessian, a_eq, _, reach = self._constant
+        _, _, gamma_q, _, phi_q, phi_p = self._maps
         g = -2.0 * weights * np.ravel(nominal_inputs)
-        a_eq = gamma_p[h - 1]  # rest at the end: p(H) = Φ_p x0 + Γ_p U = 0
-        b_eq = -(phi_p[h - 1] @ x0)
+        b_eq = -(phi_p[h - 1] @ x0)  # rest at the end: p(H) = Φ_p x0 + Γ_p U = 0
         upper = poly_upper.copy()
         upper[: speed_x0.shape[0]] -= speed_x0 @ x0
         warm_inputs = np.asarray(own.inputs, dtype=float)
@@ -303,8 +326,8 @@ class SafetyFilter:
         # then the obstacles (16) about the own announced plan (r_o).
         n_mates = others_m.shape[0]
         points = np.concatenate([0.5 * (mine[None] + others_m), obstacle_position_m])
+        no = np.zeros(0, dtype=bool)
         if points.shape[0] == 0:
-            no = np.zeros(0, dtype=bool)
             return QpMatrices(hessian, g, a_eq, b_eq, poly_rows, upper, poly_kinds, no), warm_inputs
         radii = np.concatenate(
             [np.full(n_mates, 0.5 * self._r_sep), np.asarray(obstacle_radius_m, dtype=float)]
@@ -314,19 +337,28 @@ class SafetyFilter:
             eta[n_mates:, -1] = _beside_ray(
                 mine[-1], obstacle_position_m, eta[n_mates:, -1], self._flock.sample_time_s
             )
-        rows = -np.einsum("gtm,tmv->gtv", eta, gamma_q).reshape(-1, h * m)  # −ηᵀS_qΓ_t U <= …
-        const = np.einsum("gtm,gtm->gt", eta, free_q[None] - points)
         achieved = np.einsum("gtm,gtm->gt", eta, warm_q[None] - points)
-        r = np.broadcast_to(radii[:, None], achieved.shape)
-        r_hard, short = _relaxed_bounds(r, achieved, np.ones(h, dtype=bool))
-        kind = np.repeat(
-            np.where(np.arange(points.shape[0]) < n_mates, RowKind.SEPARATION, RowKind.OBSTACLE),
-            h,
-        ).astype(np.int8)
-        flat_short = short.reshape(-1)
-        c = np.vstack([poly_rows, rows, rows[flat_short]])
-        c_upper = np.concatenate([upper, (const - r_hard).reshape(-1), (const - r)[short]])
-        kinds = np.concatenate([poly_kinds, kind, kind[flat_short]])
+        clear = achieved - radii[:, None]
+        g_idx, t_idx = np.nonzero(clear < reach[None] + _PRUNE_MARGIN_M)
+        if g_idx.size == 0:
+            return QpMatrices(hessian, g, a_eq, b_eq, poly_rows, upper, poly_kinds, no), warm_inputs
+        e = eta[g_idx, t_idx]  # (k, m)
+        rows = -np.einsum("km,kmv->kv", e, gamma_q[t_idx])  # −ηᵀS_qΓ_t U <= const − r
+        const = np.einsum("km,km->k", e, free_q[t_idx] - points[g_idx, t_idx])
+        r_k = radii[g_idx]
+        # As in P_i: where the shifted commitment falls short (by more than solver
+        # tolerance), the hard row asks 1 mm less than it achieves, a soft row the rest.
+        short = clear[g_idx, t_idx] < -_PLAN_TOLERANCE_M
+        r_hard = np.where(short, achieved[g_idx, t_idx] - 1e-3, r_k) if short.any() else r_k
+        kind = (RowKind.SEPARATION + (g_idx >= n_mates)).astype(np.int8)
+        if short.any():
+            c = np.vstack([poly_rows, rows, rows[short]])
+            c_upper = np.concatenate([upper, const - r_hard, (const - r_k)[short]])
+            kinds = np.concatenate([poly_kinds, kind, kind[short]])
+        else:
+            c = np.vstack([poly_rows, rows])
+            c_upper = np.concatenate([upper, const - r_hard])
+            kinds = np.concatenate([poly_kinds, kind])
         soft = np.zeros(c.shape[0], dtype=bool)
         soft[poly_rows.shape[0] + rows.shape[0] :] = True
         return QpMatrices(hessian, g, a_eq, b_eq, c, c_upper, kinds, soft), warm_inputs
@@ -365,7 +397,8 @@ class SafetyFilter:
         # outside ū back onto it (the plan is rolled out from the inputs applied).
         norms = np.linalg.norm(inputs, axis=1)
         over = norms > self._flock.max_accel_mps2
-        inputs[over] *= (self._flock.max_accel_mps2 / norms[over])[:, None]
+        if over.any():
+            inputs[over] *= (self._flock.max_accel_mps2 / norms[over])[:, None]
         states = self.states(x0, inputs)
         plan = CommittedPlan(k, states, inputs)
         slack = half_slack(states[0, : self._flock.dim], own, others_m, self._r_sep)
@@ -375,8 +408,10 @@ class SafetyFilter:
         """(inputs, whether u(0) moved) by DAQP on every row; (None, True) if infeasible."""
         import daqp
 
-        ne = qp.a_eq.shape[0]
-        a = np.vstack([qp.a_eq, np.asarray(qp.c)])
+        _, _, fixed_rows, _ = self._constant
+        ne, n_fixed = qp.a_eq.shape[0], fixed_rows.shape[0]
+        c = np.asarray(qp.c)
+        a = np.vstack([fixed_rows, c[n_fixed - ne :]]) if c.shape[0] > n_fixed - ne else fixed_rows
         upper = np.concatenate([qp.b_eq, qp.c_upper])
         lower = np.full(upper.size, -_INFINITY)
         lower[:ne] = qp.b_eq
@@ -413,7 +448,7 @@ def _beside_ray(
     if obstacle_position_m.shape[1] < 2:
         return out
     velocity = (obstacle_position_m[:, -1] - obstacle_position_m[:, -2]) / sample_time_s
-    speed = np.linalg.norm(velocity, axis=1)
+    speed = np.sqrt(np.einsum("om,om->o", velocity, velocity))
     for o in np.flatnonzero(speed > 1e-9):
         along = velocity[o] / speed[o]
         rel = rest_m - obstacle_position_m[o, -1]
@@ -465,7 +500,9 @@ def separation_bound(half_slacks: Sequence[Sequence[tuple[int, float]]], r_sep_m
 def _unit(diff: np.ndarray, *, fallback: np.ndarray) -> np.ndarray:
     """Unit vectors of ``diff`` along the last axis; (near) zero ones from ``fallback``,
     else the x axis."""
-    norm = np.linalg.norm(diff, axis=-1, keepdims=True)
+    norm = np.sqrt(np.einsum("...m,...m->...", diff, diff))[..., None]
+    if norm.min(initial=np.inf) > 1e-9:
+        return diff / norm
     fb = np.broadcast_to(fallback, diff.shape)
     fb_norm = np.linalg.norm(fb, axis=-1, keepdims=True)
     axis = np.zeros(diff.shape)
