@@ -22,6 +22,17 @@ Behaviour a client must know (all times are vehicle time since boot, seconds):
   ``"Mode change to GUIDED failed: requires position"``. Arming fails with
   ``"PreArm: Need Position Estimate"``. At ready the STATUSTEXT
   ``"EKF3 IMU0 is using GPS"`` is sent and the position streams start.
+* Its own frame, as on the real stacks (docs/autopilots.md, "EKF origins"): the physics
+  runs in one truth NED frame about the fleet's geodetic origin (``origin_*``, the same
+  for every vehicle), but each vehicle reports LOCAL_POSITION_NED about its own EKF
+  origin, which its estimator sets from its own position when it becomes ready (or had
+  from boot: ``VehicleConfig.ekf_origin``). GPS_GLOBAL_ORIGIN and HOME_POSITION are sent
+  when they change and on REQUEST_MESSAGE (before they exist: ACCEPTED and nothing, as
+  ArduCopter answers); GLOBAL_POSITION_INT and GPS_RAW_INT carry the true place.
+  SET_GPS_GLOBAL_ORIGIN before the vehicle has an origin sets it (both stacks); after,
+  ArduCopter ignores it and PX4 moves its frame to it. ArduCopter takes the altitude of
+  a given origin for that of its local z = 0 (its z stays relative to where it started),
+  PX4's frame is geometric about the origin in all three axes.
 * A HEARTBEAT is sent at once whenever the mode or the arming state changes, besides
   the 1 Hz stream.
 * Refusals are COMMAND_ACK ``MAV_RESULT_FAILED`` (state does not allow it) or
@@ -58,6 +69,13 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from groundstation.errors import ConfigError, GroundStationError
+from groundstation.geodesy import (
+    DEFAULT_WORLD_ORIGIN,
+    FrameTransform,
+    GeodeticPoint,
+    geodetic_to_enu,
+    ned_to_geodetic,
+)
 
 ARGUMENTS_SOURCE = "<arguments>"
 
@@ -87,10 +105,9 @@ BATTERY_FULL_V = 16.8
 BATTERY_EMPTY_V = 13.2
 BATTERY_CELLS = 4
 BATTERY_CRITICAL_FRACTION = 0.15
-DEFAULT_ORIGIN_LAT_DEG = -35.363261
-DEFAULT_ORIGIN_LON_DEG = 149.165230
-DEFAULT_ORIGIN_ALT_M = 584.0
-EARTH_RADIUS_M = 6378137.0
+DEFAULT_ORIGIN_LAT_DEG = DEFAULT_WORLD_ORIGIN.latitude_deg
+DEFAULT_ORIGIN_LON_DEG = DEFAULT_WORLD_ORIGIN.longitude_deg
+DEFAULT_ORIGIN_ALT_M = DEFAULT_WORLD_ORIGIN.altitude_amsl_m
 SIGNING_EPOCH_UNIX_S = 1420070400
 """MAVLink 2 signing timestamps count 10 µs units since 2015-01-01 00:00 UTC."""
 COMMAND_CACHE_S = 10.0
@@ -407,8 +424,8 @@ class VehicleConfig:
 
     Attributes:
         sysid: MAVLink system id, 1..254 (255 is the ground station's).
-        start_position_ned_m: (north, east, down) start in the vehicle's local NED frame,
-            metres; down must be 0 (vehicles start on the ground).
+        start_position_ned_m: (north, east, down) start in the fleet's truth NED frame
+            (about ``origin_*``), metres; down must be 0 (vehicles start on the ground).
         compid: MAVLink component id of the autopilot, 1..255.
         ready_after_s: Seconds after boot until the estimator has a position.
         max_accel_mps2: Saturation of the horizontal acceleration norm (and of the
@@ -416,9 +433,13 @@ class VehicleConfig:
         max_speed_mps: Saturation of the horizontal speed, m/s.
         battery_flight_s: Seconds of armed time that drain a full battery.
         signing_key: 32-byte MAVLink 2 signing key, or None for no signing.
-        origin_lat_deg: Latitude of the local frame's origin, degrees.
-        origin_lon_deg: Longitude of the local frame's origin, degrees.
+        origin_lat_deg: Latitude of the truth frame's origin (the same for a whole
+            fleet), degrees.
+        origin_lon_deg: Longitude of the truth frame's origin, degrees.
         origin_alt_m: Altitude (AMSL) of the ground, metres.
+        ekf_origin: An EKF origin the vehicle has from boot (an autopilot that booted
+            long ago somewhere else, and was carried to its start); None: its estimator
+            sets one at its own position when it becomes ready.
         autopilot: The personality: ``"ardupilot"`` (ArduCopter) or ``"px4"`` (PX4's
             modes, estimator report, takeoff, OFFBOARD rules and failsafes; see
             :class:`SimVehicle`).
@@ -444,6 +465,7 @@ class VehicleConfig:
     origin_alt_m: float = DEFAULT_ORIGIN_ALT_M
     autopilot: str = "ardupilot"
     altitude_error_m: float = 0.0
+    ekf_origin: GeodeticPoint | None = None
 
     def __post_init__(self) -> None:
         for key, value, low, high in (
@@ -480,6 +502,8 @@ class VehicleConfig:
             raise ConfigError(ARGUMENTS_SOURCE, "vehicle.origin_lon_deg", "must be in [-180, 180]")
         if not _finite(self.origin_alt_m):
             raise ConfigError(ARGUMENTS_SOURCE, "vehicle.origin_alt_m", "must be finite")
+        if self.ekf_origin is not None and not isinstance(self.ekf_origin, GeodeticPoint):
+            raise ConfigError(ARGUMENTS_SOURCE, "vehicle.ekf_origin", "must be a GeodeticPoint")
         if self.autopilot not in AUTOPILOTS:
             raise ConfigError(
                 ARGUMENTS_SOURCE, "vehicle.autopilot", f"must be one of {', '.join(AUTOPILOTS)}"
@@ -564,6 +588,8 @@ class VehicleState:
         counts: Counters since boot.
         mode_name: The autopilot's own name of its mode (``"GUIDED"``, ``"AUTO.LOITER"``).
         autopilot: The personality (``"ardupilot"`` or ``"px4"``).
+        ekf_origin: (latitude deg, longitude deg, altitude m AMSL) of its EKF origin, or
+            None while it has none.
     """
 
     sysid: int
@@ -584,6 +610,7 @@ class VehicleState:
     counts: VehicleCounts
     mode_name: str = ""
     autopilot: str = "ardupilot"
+    ekf_origin: tuple[float, float, float] | None = None
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready form (the mode by name)."""
@@ -716,8 +743,20 @@ class SimVehicle:
         self._landed_disarm_at: float | None = None  # PX4: "Disarmed by landing" due
         self._home_ned = np.array(config.start_position_ned_m, dtype=np.float64)
         self._home_ned[2] -= config.altitude_error_m  # the estimate's view of the ground
+        # The frames: truth NED (physics) about the fleet's origin; the vehicle's own NED
+        # about its EKF origin (None until it has one), which it reports in.
+        self._world = GeodeticPoint(
+            config.origin_lat_deg, config.origin_lon_deg, config.origin_alt_m
+        )
+        self._truth = FrameTransform(self._world, self._world)
+        self._ekf_origin: GeodeticPoint | None = None
+        self._local: FrameTransform | None = None
+        if config.ekf_origin is not None:
+            self._set_ekf_origin(config.ekf_origin, announce=False)
         self._revert: tuple[float, CopterMode, CopterMode] | None = None  # (at, to, failed)
         self._was_ready = self.ready
+        if self._was_ready and self._ekf_origin is None:  # ready at boot
+            self._set_ekf_origin(self._own_origin(), announce=False)
         self._takeoff_altitude_m = 0.0
         self._auto_disarm_at: float | None = None
         self._target: _Target | None = None
@@ -790,6 +829,13 @@ class SimVehicle:
             counts=VehicleCounts(**self._counts),
             mode_name=self._mode_name(),
             autopilot=self._config.autopilot,
+            ekf_origin=None
+            if self._ekf_origin is None
+            else (
+                self._ekf_origin.latitude_deg,
+                self._ekf_origin.longitude_deg,
+                self._ekf_origin.altitude_amsl_m,
+            ),
         )
 
     def _mode_name(self) -> str:
@@ -982,6 +1028,8 @@ class SimVehicle:
     def _update_timers(self) -> None:
         if not self._was_ready and self.ready:
             self._was_ready = True
+            if self._ekf_origin is None:
+                self._set_ekf_origin(self._own_origin())
             self._statustext(mavlink2.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
             for msg_id in (MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT):
                 self._next_due_s[msg_id] = self._first_due(msg_id)
@@ -1376,6 +1424,8 @@ class SimVehicle:
             if not _finite(p[0]) or p[0] != int(p[0]):
                 return mavlink2.MAV_RESULT_DENIED
             msg = self._build(int(p[0])) if int(p[0]) in _REQUESTABLE else None
+            if msg is None and int(p[0]) in (MSG_GPS_GLOBAL_ORIGIN, MSG_HOME_POSITION):
+                return mavlink2.MAV_RESULT_ACCEPTED  # none yet: ArduCopter sends nothing
             if msg is None:
                 return mavlink2.MAV_RESULT_FAILED
             self._send(msg)
@@ -1607,6 +1657,7 @@ class SimVehicle:
             self._counts["nonfinite_dropped"] += 1
             return
         self._last_setpoint_s = self._time_s  # PX4 offers OFFBOARD on this, in any mode
+        pos, vel, acc = self._from_local(pos, vel, acc)
         if self._mode is not CopterMode.GUIDED:
             self._counts["setpoints_ignored_mode"] += 1
             return
@@ -1631,8 +1682,87 @@ class SimVehicle:
     def _on_gps_origin(self, msg: Any) -> None:
         if not self._targets_me(msg.target_system):
             return
-        # The simulated vehicle has its own (GPS) origin; it only records the request.
         self._counts["gps_global_origins"] += 1
+        try:
+            origin = GeodeticPoint.from_mavlink(msg.latitude, msg.longitude, msg.altitude)
+        except ValueError:
+            return
+        # Before it has an origin both stacks take it; after, ArduCopter ignores it
+        # (silently) and PX4 moves its frame to it (measured, docs/autopilots.md).
+        if self._ekf_origin is None or self._px4:
+            self._set_ekf_origin(origin)
+
+    # ---------------------------------------------------------------- frames
+
+    def _set_ekf_origin(self, origin: GeodeticPoint, *, announce: bool = True) -> None:
+        """Make ``origin`` the EKF origin; tell the ground station (both stacks do)."""
+        self._ekf_origin = origin
+        # ArduCopter's local z = 0 stays at the altitude it started at, whatever the
+        # origin's altitude says; PX4's frame is geometric about the origin.
+        frame_altitude = origin.altitude_amsl_m if self._px4 else self._config.origin_alt_m
+        self._local = FrameTransform(
+            GeodeticPoint(origin.latitude_deg, origin.longitude_deg, frame_altitude), self._world
+        )
+        if announce:
+            for msg_id in (MSG_GPS_GLOBAL_ORIGIN, MSG_HOME_POSITION):
+                msg = self._build(msg_id)
+                if msg is not None:
+                    self._send(msg)
+
+    def _home_position(self) -> Any:
+        """HOME_POSITION, or None before the vehicle has an origin (it sets its home
+        with it): the home's place, and its position about the EKF origin it reports
+        (geometric, on both stacks: measured)."""
+        origin = self._ekf_origin
+        if origin is None:
+            return None
+        home = self._home_ned  # PX4 sets it again at arming (from its estimate)
+        lat, lon = self._lat_lon_e7(home[0], home[1])
+        place = GeodeticPoint(lat * 1e-7, lon * 1e-7, self._home_altitude_amsl_m())
+        x, y, z = FrameTransform(origin, self._world).world_enu_to_ned(
+            geodetic_to_enu(place, self._world)
+        )
+        return self._mav.home_position_encode(
+            lat,
+            lon,
+            round(place.altitude_amsl_m * 1000.0),
+            x,
+            y,
+            z,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+        )
+
+    def _own_origin(self) -> GeodeticPoint:
+        """The origin its estimator sets from its own GPS: where it stands, at the
+        ground's altitude."""
+        here = self._place(self._position)
+        return GeodeticPoint(here.latitude_deg, here.longitude_deg, self._config.origin_alt_m)
+
+    def _place(self, position_ned_m: np.ndarray) -> GeodeticPoint:
+        """The place of a truth-frame position (NED, m)."""
+        return ned_to_geodetic(position_ned_m, self._world)
+
+    def _to_local(self, position_ned_m: np.ndarray, origin: FrameTransform) -> np.ndarray:
+        """A truth-frame position (NED, m) in the NED frame of ``origin``."""
+        return origin.world_enu_to_ned(self._truth.ned_to_world_enu(position_ned_m))
+
+    def _from_local(
+        self, position_ned_m: np.ndarray, velocity_ned_mps: np.ndarray, accel_ned_mps2: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A setpoint's vectors from the vehicle's own NED into the truth frame (as they
+        are, without an origin yet)."""
+        local = self._local
+        if local is None:
+            return position_ned_m, velocity_ned_mps, accel_ned_mps2
+        truth = self._truth
+        return (
+            truth.world_enu_to_ned(local.ned_to_world_enu(position_ned_m)),
+            truth.rotate_world_enu_to_ned(local.rotate_ned_to_world_enu(velocity_ned_mps)),
+            truth.rotate_world_enu_to_ned(local.rotate_ned_to_world_enu(accel_ned_mps2)),
+        )
 
     def _on_param_request_list(self, msg: Any) -> None:
         if not self._targets_me(msg.target_system, msg.target_component):
@@ -1748,12 +1878,8 @@ class SimVehicle:
         return round(self._time_s * 1000.0) & 0xFFFFFFFF
 
     def _lat_lon_e7(self, north_m: float, east_m: float) -> tuple[int, int]:
-        lat0 = self._config.origin_lat_deg
-        lat = lat0 + math.degrees(north_m / EARTH_RADIUS_M)
-        lon = self._config.origin_lon_deg + math.degrees(
-            east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0)))
-        )
-        return round(lat * 1e7), round(lon * 1e7)
+        place = self._place(np.array([north_m, east_m, 0.0]))
+        return round(place.latitude_deg * 1e7), round(place.longitude_deg * 1e7)
 
     def _system_status(self) -> int:
         if self._phase is _Phase.FALLING:
@@ -1867,11 +1993,23 @@ class SimVehicle:
             roll = math.atan2(float(self._accel[1]), GRAVITY_MPS2)
             pitch = -math.atan2(float(self._accel[0]), GRAVITY_MPS2)
             return mav.attitude_encode(t_ms, roll, pitch, 0.0, 0.0, 0.0, 0.0)
+        if msg_id == MSG_GPS_GLOBAL_ORIGIN:
+            origin = self._ekf_origin
+            if origin is None:
+                return None
+            return mav.gps_global_origin_encode(*origin.to_mavlink(), int(self._time_s * 1e6))
+        if msg_id == MSG_HOME_POSITION:
+            return self._home_position()
         if not self.ready:
             return None  # nothing below exists without a position estimate
         est = self._estimated_position()  # what the estimator reports (altitude error)
         if msg_id == MSG_LOCAL_POSITION_NED:
-            return mav.local_position_ned_encode(t_ms, est[0], est[1], est[2], v[0], v[1], v[2])
+            local = self._local
+            if local is None:
+                return None
+            x, y, z = self._to_local(est, local)
+            vx, vy, vz = local.rotate_world_enu_to_ned(self._truth.rotate_ned_to_world_enu(v))
+            return mav.local_position_ned_encode(t_ms, x, y, z, vx, vy, vz)
         if msg_id == MSG_GLOBAL_POSITION_INT:
             lat, lon = self._lat_lon_e7(p[0], p[1])
             return mav.global_position_int_encode(
@@ -1885,24 +2023,6 @@ class SimVehicle:
                 round(v[2] * 100.0),
                 0,
             )
-        if msg_id == MSG_HOME_POSITION:
-            home = self._home_ned  # PX4 sets it again at arming (from its estimate)
-            lat, lon = self._lat_lon_e7(home[0], home[1])
-            return mav.home_position_encode(
-                lat,
-                lon,
-                round(self._home_altitude_amsl_m() * 1000.0),
-                home[0],
-                home[1],
-                home[2],
-                [1.0, 0.0, 0.0, 0.0],
-                0.0,
-                0.0,
-                0.0,
-            )
-        if msg_id == MSG_GPS_GLOBAL_ORIGIN:
-            lat, lon = self._lat_lon_e7(0.0, 0.0)
-            return mav.gps_global_origin_encode(lat, lon, round(self._config.origin_alt_m * 1000.0))
         if msg_id == MSG_AUTOPILOT_VERSION:
             return mav.autopilot_version_encode(
                 _CAPABILITIES,

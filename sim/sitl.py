@@ -33,6 +33,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from groundstation.errors import ConfigError
+from groundstation.geodesy import DEFAULT_WORLD_ORIGIN, GeodesyError, GeodeticPoint
 from sim.mavlink_vehicle import (
     ARGUMENTS_SOURCE,
     AUTOPILOTS,
@@ -97,6 +98,42 @@ def parse_address(text: str) -> tuple[str, int]:
     return host, port
 
 
+def parse_place(text: str, key: str) -> GeodeticPoint:
+    """Parse ``"LAT,LON,ALT"`` (degrees, degrees, metres AMSL).
+
+    Raises:
+        ConfigError: If it is not three numbers that make a place on Earth.
+    """
+    try:
+        lat, lon, alt = (float(part) for part in text.split(","))
+        return GeodeticPoint(lat, lon, alt)
+    except (ValueError, GeodesyError) as e:
+        raise ConfigError(ARGUMENTS_SOURCE, key, f"expected 'lat,lon,alt', got {text!r}") from e
+
+
+def parse_ekf_origins(items: Sequence[str]) -> dict[int, GeodeticPoint]:
+    """Parse ``--ekf-origin SYSID:LAT,LON,ALT`` options into sysid -> origin.
+
+    Raises:
+        ConfigError: On a malformed item or a sysid given twice.
+    """
+    out: dict[int, GeodeticPoint] = {}
+    for item in items:
+        sysid_text, sep, place = item.partition(":")
+        try:
+            sysid = int(sysid_text)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ConfigError(
+                ARGUMENTS_SOURCE, "ekf_origin", f"expected 'SYSID:LAT,LON,ALT', got {item!r}"
+            )
+        if sysid in out:
+            raise ConfigError(ARGUMENTS_SOURCE, "ekf_origin", f"sysid {sysid} given twice")
+        out[sysid] = parse_place(place, "ekf_origin")
+    return out
+
+
 def parse_signing_key(text: str) -> bytes:
     """Parse a 64-hex-digit (32-byte) MAVLink 2 signing key.
 
@@ -145,6 +182,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-accel", type=float, default=3.0, help="m/s², horizontal")
     parser.add_argument("--max-speed", type=float, default=5.0, help="m/s, horizontal")
     parser.add_argument("--seed", type=int, default=0, help="seed of the garbage generator")
+    parser.add_argument(
+        "--origin",
+        default=None,
+        metavar="LAT,LON,ALT",
+        help="geodetic origin of the positions (the world origin: each vehicle's home lies at "
+        "its position about it); default ArduPilot SITL's home, "
+        f"{DEFAULT_WORLD_ORIGIN.latitude_deg:g},{DEFAULT_WORLD_ORIGIN.longitude_deg:g},"
+        f"{DEFAULT_WORLD_ORIGIN.altitude_amsl_m:g}",
+    )
+    parser.add_argument(
+        "--ekf-origin",
+        action="append",
+        default=[],
+        metavar="SYSID:LAT,LON,ALT",
+        help="an EKF origin the vehicle has from boot (one that booted long ago elsewhere); "
+        "by default each sets its own where it stands when its estimator is ready",
+    )
     parser.add_argument(
         "--autopilot",
         default="ardupilot",
@@ -208,6 +262,11 @@ def build_fleet(args: argparse.Namespace) -> SimFleet:
     )
     key = None if args.signing_key is None else parse_signing_key(args.signing_key)
     autopilots = parse_autopilots(args.autopilot, count)
+    origin = DEFAULT_WORLD_ORIGIN if args.origin is None else parse_place(args.origin, "origin")
+    ekf_origins = parse_ekf_origins(args.ekf_origin)
+    unknown = sorted(set(ekf_origins) - {args.first_sysid + i for i in range(count)})
+    if unknown:
+        raise ConfigError(ARGUMENTS_SOURCE, "ekf_origin", f"no vehicle with sysid {unknown[0]}")
     configs = [
         VehicleConfig(
             sysid=args.first_sysid + i,
@@ -219,6 +278,10 @@ def build_fleet(args: argparse.Namespace) -> SimFleet:
             signing_key=key,
             autopilot=autopilots[i],
             altitude_error_m=_altitude_error(args.altitude_error, autopilots[i]),
+            origin_lat_deg=origin.latitude_deg,
+            origin_lon_deg=origin.longitude_deg,
+            origin_alt_m=origin.altitude_amsl_m,
+            ekf_origin=ekf_origins.get(args.first_sysid + i),
         )
         for i, (north, east) in enumerate(positions)
     ]

@@ -2,7 +2,9 @@
 
 The vehicles run in ``python -m sim.sitl`` (real MAVLink 2 over UDP on 127.0.0.1, like
 an ArduCopter SITL). :class:`SitlProcess` starts it with the mission's vehicles (ports,
-system ids, start positions), waits until it is ready, and offers its fault-injection
+system ids, homes: the mission's world origin, or
+:data:`~groundstation.geodesy.DEFAULT_WORLD_ORIGIN`, plus each ``start_m``; each vehicle
+then sets its own EKF origin at its home), waits until it is ready, and offers its fault-injection
 commands (``cut``, ``pose-off``, ``battery``, ``push``, ``garbage``, ``state``) for
 tests and demonstrations.
 """
@@ -26,6 +28,7 @@ from typing import Any
 
 from bridges.mavlink.frames import enu_to_ned
 from groundstation.errors import ConfigError, GroundStationError
+from groundstation.geodesy import DEFAULT_WORLD_ORIGIN, GeodeticPoint
 from groundstation.missions import Mission
 
 _ADDRESS = re.compile(r"^udpout:127\.0\.0\.1:(\d+)$")
@@ -42,12 +45,16 @@ class SitlLayout:
     Attributes:
         base_port: UDP port of the first vehicle (the others follow in order).
         first_sysid: System id of the first vehicle (the others follow in order).
-        positions_ned_m: (n, 2) start positions in the vehicles' NED frame.
+        positions_ned_m: (n, 2) start positions, NED about ``world_origin`` (m).
+        world_origin: Where the positions are measured from: the mission's world origin,
+            or :data:`DEFAULT_WORLD_ORIGIN` (with an anchor vehicle that is then where
+            the world frame ends up, since the anchor's home is its start_m about it).
     """
 
     base_port: int
     first_sysid: int
     positions_ned_m: tuple[tuple[float, float], ...]
+    world_origin: GeodeticPoint = DEFAULT_WORLD_ORIGIN
 
 
 def free_udp_ports(count: int, attempts: int = 50) -> int:
@@ -104,7 +111,8 @@ def sitl_layout(mission: Mission) -> SitlLayout:
     for v in mission.vehicles:
         ned = enu_to_ned([float(v.start_enu_m[0]), float(v.start_enu_m[1]), 0.0])
         positions.append((float(ned[0]), float(ned[1])))
-    return SitlLayout(ports[0], sysids[0], tuple(positions))
+    origin = mission.world.origin or DEFAULT_WORLD_ORIGIN
+    return SitlLayout(ports[0], sysids[0], tuple(positions), origin)
 
 
 class SimProcess:
@@ -269,6 +277,16 @@ class SitlProcess(SimProcess):
             str(layout.first_sysid),
             "--positions-ned",
             positions,
+            # One word with "=": a southern latitude would read as an option.
+            "--origin="
+            + ",".join(
+                f"{v:.9f}"
+                for v in (
+                    layout.world_origin.latitude_deg,
+                    layout.world_origin.longitude_deg,
+                    layout.world_origin.altitude_amsl_m,
+                )
+            ),
             "--autopilot",
             ",".join(v.autopilot for v in mission.vehicles),  # each its own personality
             *extra_args,

@@ -135,7 +135,8 @@ def _fly(mavsdk: Any, sitl: SitlProcess) -> None:
     assert position.latitude_deg == pytest.approx(-35.363261, abs=1e-7)
     assert position.longitude_deg > 149.165230  # vehicle 2 starts 2 m east of the origin
     ned = _until(telemetry.position_velocity_ned, lambda p: math.isfinite(p.position.east_m), 5.0)
-    assert (ned.position.north_m, ned.position.east_m) == pytest.approx((0.0, 2.0), abs=1e-3)
+    # Like a real autopilot, about its own EKF origin, set where it stood when ready.
+    assert (ned.position.north_m, ned.position.east_m) == pytest.approx((0.0, 0.0), abs=1e-3)
 
     action.set_takeoff_altitude(1.0)
     action.arm()  # in STABILIZE, like a pilot would
