@@ -838,9 +838,10 @@ class Station:
         """Take off to ``altitude_m`` above each vehicle's home, and put each back into
         the mode that obeys setpoints where its autopilot leaves another by design.
 
-        A vehicle is up when its height above its home is within the takeoff tolerance,
-        or when its autopilot says its own takeoff has ended (``Telemetry.taking_off``
-        seen and gone; in GUIDED, or in HOLD as PX4's AUTO.LOITER) above
+        A vehicle is up when its autopilot no longer flies a takeoff of its own
+        (``Telemetry.taking_off``), it is in GUIDED or in the HOLD an autopilot ends its
+        takeoff in (PX4's AUTO.LOITER), and either its height above its home is within
+        the takeoff tolerance or its autopilot's takeoff has ended (seen and gone) above
         :data:`TAKEOFF_SIGNAL_MIN_FRACTION` of the height: it then hovers on the
         station's altitude hold (home + ``altitude_m``). One that ended its takeoff in
         HOLD is asked for GUIDED (PX4 OFFBOARD) :data:`GUIDED_AFTER_TAKEOFF_DELAY_S`
@@ -898,13 +899,19 @@ class Station:
         reached = abs(height - altitude_m) <= tol
         signalled = (
             v.saw_takeoff
-            and not tel.taking_off
             and tel.armed
             and not tel.landed
-            and tel.mode in (FlightMode.GUIDED, FlightMode.HOLD)
             and height >= TAKEOFF_SIGNAL_MIN_FRACTION * altitude_m
         )
-        if not (reached or signalled):
+        # Never while the autopilot still flies its own takeoff (PX4 in AUTO.TAKEOFF
+        # whose height reads right already: measured on real PX4, its home and its
+        # estimate disagree by tenths of a metre), and only in GUIDED or in the HOLD an
+        # autopilot ends its takeoff in by design: another mode is a failsafe or a pilot.
+        if (
+            not (reached or signalled)
+            or tel.taking_off
+            or tel.mode not in (FlightMode.GUIDED, FlightMode.HOLD)
+        ):
             return False
         v.status = Status.FLOCKING
         v.took_off = True

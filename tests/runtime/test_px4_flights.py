@@ -124,3 +124,19 @@ def _bridges(mission: Any) -> Any:
     from groundstation.runtime.compose import make_bridges
 
     return make_bridges(mission)
+
+
+def test_a_vehicle_at_height_still_in_auto_takeoff_is_not_up_yet(lines: list[str]) -> None:
+    """With a tolerance looser than PX4's own acceptance, the height reads right while
+    PX4 still flies AUTO.TAKEOFF (measured on real PX4, its home and its estimate
+    disagreeing): taken as up then, it would be steered in AUTO.TAKEOFF and trip
+    control_mode. It is up once PX4 ends its takeoff in AUTO.LOITER."""
+    data = _px4_mission(flock_s=2.0)
+    data["mission"]["takeoff_tolerance_m"] = 1.0  # PX4 hands over 0.6 m short
+    mission = make_mission(data)
+    with sitl(mission):
+        _, summary = fly(mission, progress=lines.append)
+    assert summary.clean, (summary.reason, summary.problems)
+    assert not [e for e in summary.events if e.kind == "control_mode"]
+    ended = [line for line in lines if "takeoff ended in AUTO.LOITER at" in line]
+    assert len(ended) == 4, lines
