@@ -141,3 +141,36 @@ def test_the_flight_table_shows_each_vehicles_late_steps_on_its_plan() -> None:
     assert "late steps" in text
     rows = {line.split()[1]: line.split() for line in text.splitlines() if "landed" in line}
     assert rows["v1"][-2] == "0" and rows["v2"][-2] == "7"  # the last column, before │
+
+
+@pytest.mark.parametrize(
+    ("completed", "reason", "problems", "code", "title"),
+    [
+        (True, "", (), 0, "flight sitl-2: completed"),
+        (False, "stop requested", (), 1, "flight sitl-2: ended early (stop requested)"),
+        (
+            True,
+            "",
+            ("v2 never flew the flock: in AUTO.LOITER, not in the mode that obeys setpoints",),
+            3,
+            "flight sitl-2: completed with 1 problem: v2 never flew the flock: in AUTO.LOITER",
+        ),
+    ],
+)
+def test_a_flight_whose_vehicles_did_not_obey_is_not_completed(
+    completed: bool, reason: str, problems: tuple[str, ...], code: int, title: str
+) -> None:
+    from rich.console import Console
+
+    from groundstation.cli import flight_exit_code, flight_table
+    from groundstation.runtime.station import FlightSummary
+
+    summary = FlightSummary(
+        "sitl-2", completed, reason, 30.0, 20.0, 200, 0, (0.2, 1.0, 2.0), (20.0, 40.0, 50.0),
+        (30.0, 60.0, 70.0), 1.5, 1.4, 0, float("inf"), (), (), "", None, problems=problems,
+    )  # fmt: skip
+    assert summary.clean is (completed and not problems)
+    assert flight_exit_code(summary) == code
+    console = Console(record=True, width=300)
+    console.print(flight_table(summary))
+    assert title in " ".join(console.export_text().split())
