@@ -514,6 +514,8 @@ class MavlinkLink:
         self._home_local_ned_m: tuple[float, float, float] | None = None
         self._home_enu_m: FloatArray | None = None
         self._home_mismatch_m: float | None = None
+        self._dropped_origin: GeodeticPoint | None = None  # dropped for a HOME_POSITION
+        self._home_check = True
         self._gps_altitude_amsl_m: float | None = None
         self._counts = dict.fromkeys(
             (
@@ -884,7 +886,20 @@ class MavlinkLink:
             return
         mismatch = codec.home_mismatch_m(home, self._home_local_ned_m, transform)
         self._home_mismatch_m = mismatch
-        if mismatch > HOME_MISMATCH_TOLERANCE_M:
+        if mismatch > HOME_MISMATCH_TOLERANCE_M and self._ekf_origin == self._dropped_origin:
+            # Asked again, the vehicle gives the same origin: its HOME_POSITION disagrees
+            # with itself (a firmware that leaves x, y, z unset), not with a moved frame.
+            # Dropping the origin again would only make the pose flicker.
+            if self._home_check:
+                _log.warning(
+                    "%s: HOME_POSITION stays %.2f m off in the frame of its EKF origin %s: "
+                    "not cross-checking it",
+                    self.vehicle_id,
+                    mismatch,
+                    self._ekf_origin,
+                )
+            self._home_check = False
+        if self._home_check and mismatch > HOME_MISMATCH_TOLERANCE_M:
             # The vehicle's frame has moved since its origin was learnt (PX4 takes any
             # SET_GPS_GLOBAL_ORIGIN): no pose until the origin is learnt again.
             _log.warning(
@@ -894,6 +909,7 @@ class MavlinkLink:
                 self._ekf_origin,
             )
             self._counts["frame_mismatches"] += 1
+            self._dropped_origin = self._ekf_origin
             self._ekf_origin = None
             self._home = None
             self._pose = None

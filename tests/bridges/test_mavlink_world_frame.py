@@ -225,3 +225,23 @@ def test_home_position_gives_the_home_in_the_world_and_checks_the_origin(
 def test_the_world_origin_is_not_a_place_until_it_is_valid() -> None:
     with pytest.raises(ValueError):
         GeodeticPoint(math.nan, 0.0, 0.0)
+
+
+def test_a_home_position_that_disagrees_with_itself_is_not_a_moved_frame(
+    fake: FakeVehicle,
+) -> None:
+    # A firmware that leaves HOME_POSITION's x, y, z at 0 although its home lies 5 m from
+    # its EKF origin: one mismatch, the same origin again, and then no more flicker.
+    home = place(9.08, 5.0, 0.0)
+    with make_bridge(fake) as bridge:
+        bridge.connect(3.0)
+        wait_until(lambda: bridge.telemetry().frame_known, 3.0, "the frame")
+        _home_position(fake, home, np.zeros(3))
+        wait_until(lambda: bridge.stats().frame_mismatches == 1, 2.0, "the mismatch")
+        wait_until(lambda: bridge.telemetry().frame_known, 3.0, "the same origin again")
+        _home_position(fake, home, np.zeros(3))
+        wait_until(lambda: bridge.telemetry().home_enu_m is not None, 2.0, "the home")
+        fake.local_position(0.0, 0.0, 0.0)
+        np.testing.assert_allclose(_pose_enu(bridge), [9.08, 0.0, 0.0], atol=WIRE_M)
+        assert bridge.telemetry().frame_known
+        assert bridge.stats().frame_mismatches == 1
