@@ -22,6 +22,7 @@ nothing more.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import OrderedDict, defaultdict
 from collections.abc import Collection, Mapping, Sequence
@@ -168,6 +169,9 @@ class LocalResult:
         half_slack_m: (j, s) per vehicle j in the safety range: how much farther than
             r_n/2 from the pair's midpoint the executed position lies (its share of the
             pair's margin beyond r_n).
+        nominal_mps2: (H, m) ADMM's own plan of this step before the filter (the last
+            solve of P_i, or the warm plan), for the cost gap to centralized MPC
+            (:mod:`~groundstation.control.gap`); None where nothing was planned.
     """
 
     input_mps2: FloatArray
@@ -180,6 +184,7 @@ class LocalResult:
     kept: bool = False
     relaxed: bool = False
     half_slack_m: tuple[tuple[int, float], ...] = ()
+    nominal_mps2: FloatArray | None = None
 
 
 STRUCTURES_KEPT = 6
@@ -244,6 +249,7 @@ class LocalController:
         self._committed: CommittedPlan | None = None  # the plan this vehicle keeps to
         self._recent: dict[int, CommittedPlan] = {}  # commitments of the last H steps, by k
         self._previous_lam: dict[int, FloatArray] = {}
+        self._last_layout: tuple[tuple[int, ...], int] | None = None  # members, obstacles
         for _, ws in self._cache.values():
             ws.reset()
         self._k = -1
@@ -476,7 +482,8 @@ class LocalController:
         self._iteration += 1
         d = len(self._members)
         st, workspace = self._cached(d)
-        sol = workspace.solve(self.current_qp(), hint=self._hint)
+        active = self._previous_active(workspace) if self._iteration == 1 else None
+        sol = workspace.solve(self.current_qp(), hint=self._hint, active=active)
         self._solver_ms += sol.solve_ms
         self._solves += 1
         if sol.solved and sol.u is not None:
@@ -495,6 +502,20 @@ class LocalController:
             for a, j in enumerate(self._members)
             if a > 0 and j not in self._final
         ]
+
+    def _previous_active(self, workspace: QpWorkspace) -> np.ndarray | None:
+        """The hard rows active at the end of the last step, if P_i has the same members
+        and obstacles now: the rows of the same index are active again at the first solve
+        of this step in 99 % of cases (paper scenario, ρ = 50), so DAQP starts there
+        instead of from nothing (55 iterations a first solve on average, 16 so)."""
+        if self._last_layout != (self._members, self._data.obstacle_position_m.shape[0]):
+            return None
+        rows = workspace.active_rows()
+        if rows is None:
+            return None
+        c, soft = self._fixed[2], self._fixed[5]
+        hard = c.shape[0] - int(np.count_nonzero(soft))  # soft rows come last; their set varies
+        return rows[rows < hard]
 
     # -- phase 3: (23) -------------------------------------------------------------------
     def average(self, plans_of_me: Sequence[PlanMessage]) -> list[ConsensusMessage]:
@@ -543,12 +564,14 @@ class LocalController:
         through the safety filter when it is on."""
         ubar = self._flock.max_accel_mps2
         self._previous_lam = {j: self._lam[a].copy() for a, j in enumerate(self._members)}
+        self._last_layout = (self._members, self._data.obstacle_position_m.shape[0])
         fallback = self._solved_inputs is None
         # Fallback: the warm plan, i.e. the shifted previous plan (33) or braking.
         inputs = self._warm_inputs if fallback else self._solved_inputs
         assert inputs is not None
         self._own_inputs = inputs
         plan = _saturate_rows(np.array(inputs, dtype=float), ubar)
+        nominal = frozen_array(plan)
         if self._filter is None:
             return LocalResult(
                 frozen_array(plan[0]),
@@ -556,9 +579,10 @@ class LocalController:
                 self._infeasible,
                 self._solver_ms,
                 self._solves,
-                frozen_array(plan),
+                nominal,
+                nominal_mps2=nominal,
             )
-        return self._filtered(plan, fallback)
+        return dataclasses.replace(self._filtered(plan, fallback), nominal_mps2=nominal)
 
     def _filtered(self, nominal: FloatArray, fallback: bool) -> LocalResult:
         """Commit to the plan nearest ``nominal`` that keeps every half (or keep the last)."""

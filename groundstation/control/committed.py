@@ -68,6 +68,9 @@ UNCHANGED_TOLERANCE_MPS2 = 1e-3
 """A first input within this of the nominal one counts as unchanged: where the nominal
 first input is safe, the weight :data:`FIRST_INPUT_WEIGHT` moves it by ~1e-4 m/s² at most
 (the later inputs' pull on it)."""
+ROW_MARGIN_M = 1e-5
+"""Each half and each obstacle row asks this much more than r/2 and r_o, so that what
+the solver's tolerance (1e-7 on rows) leaves never shows as a dip below r_n or r_o."""
 _DAQP_EQUALITY = 5  # DAQP's sense flag of an equality row
 _INFINITY = 1e30
 _PRIMAL_TOL = 1e-7  # m: rows (distances, speeds) hold to this
@@ -330,7 +333,10 @@ class SafetyFilter:
         if points.shape[0] == 0:
             return QpMatrices(hessian, g, a_eq, b_eq, poly_rows, upper, poly_kinds, no), warm_inputs
         radii = np.concatenate(
-            [np.full(n_mates, 0.5 * self._r_sep), np.asarray(obstacle_radius_m, dtype=float)]
+            [
+                np.full(n_mates, 0.5 * self._r_sep + ROW_MARGIN_M),
+                np.asarray(obstacle_radius_m, dtype=float) + ROW_MARGIN_M,
+            ]
         )
         eta = _unit(mine[None] - points, fallback=warm_q[None] - points)  # (G, H, m)
         if obstacle_position_m.shape[0]:

@@ -17,6 +17,7 @@ from groundstation.control.admm import (
     ConsensusMessage,
     InProcessTransport,
     LocalController,
+    LocalResult,
     Message,
     PlanMessage,
     StateAnnouncement,
@@ -104,6 +105,8 @@ class DmpcController:
         ]
         self._k = 0
         self.last_residuals: list[float] = []
+        # Each vehicle's result of the last step (its plans, the filter's outcome).
+        self.last_results: list[LocalResult] = []
 
     def _inboxes(self, transport: InProcessTransport) -> list[list[Message]]:
         """Every controller's mail, taken before any of them answers (a synchronous round)."""

@@ -373,6 +373,14 @@ class _DaqpRestricted:
             return SolveStatus.INFEASIBLE, None, iters
         return SolveStatus.MAX_ITER, None, iters
 
+    def seed(self, c: np.ndarray | BlockRows, soft: np.ndarray, rows: np.ndarray) -> None:
+        """Start the next setup over ``c`` from ``rows`` of it as the active set, and every
+        soft row's s >= 0 (a soft row gives way only where nothing meets it: DAQP drops
+        the few that do)."""
+        self._active_rows = np.asarray(rows, dtype=np.intp)
+        self._active_slacks = np.flatnonzero(soft) if soft.size else np.zeros(0, np.intp)
+        self._active_of = c
+
     def _remember_active(
         self, qp: QpMatrices, rows: np.ndarray, soft: np.ndarray, info: object
     ) -> None:
@@ -531,7 +539,21 @@ class QpWorkspace:
             raise ModelError("QP data C contains NaN or inf")
         return slack
 
-    def solve(self, qp: QpMatrices, *, hint: np.ndarray | None = None) -> QpSolution:
+    def active_rows(self) -> np.ndarray | None:
+        """Rows of the last solved QP's C active at its solution (DAQP only; None if
+        unknown)."""
+        solver = self._solver
+        if isinstance(solver, _DaqpRestricted) and solver._active_of is not None:
+            return solver._active_rows.copy()
+        return None
+
+    def solve(
+        self,
+        qp: QpMatrices,
+        *,
+        hint: np.ndarray | None = None,
+        active: np.ndarray | None = None,
+    ) -> QpSolution:
         """Solve ``qp`` exactly, warm-started from the previous instance of the same shape.
 
         Soft rows (``qp.soft``) get a slack variable s >= 0 with the exact penalty
@@ -543,6 +565,10 @@ class QpWorkspace:
             hint: (nv,) a guess of the solution (e.g. the shifted previous plan) used to
                 pick the first working set when the rows are new; otherwise the previous
                 solution is used.
+            active: Rows of a new C likely active at its solution (the local problems:
+                the rows of the same index active at the end of the previous step, a
+                measured 99 % match). They start in the working set, and DAQP starts
+                from them as its active set.
 
         Raises:
             ModelError: On non-finite data or a Hessian that is not positive definite.
@@ -564,6 +590,10 @@ class QpWorkspace:
             working = self._slack(qp, guess) > -self._keep_slack
         else:
             working = np.zeros(ni, dtype=bool)
+        if active is not None and active.size and self._rows_of is not qp.c:
+            working[active] = True
+            if isinstance(self._solver, _DaqpRestricted):
+                self._solver.seed(qp.c, qp.soft, active)
         self._rows_of = qp.c
         iterations = 0
         u: np.ndarray | None = None

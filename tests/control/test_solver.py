@@ -451,3 +451,55 @@ def test_the_flock_working_set_margins_change_the_time_not_the_solution(
     monkeypatch.setattr(solver, "KEEP_SLACK_PER_R_SEP", 1e9)  # every row from the start
     every_row = inputs()
     np.testing.assert_allclose(scaled, every_row, atol=1e-8)
+
+
+def test_a_seeded_active_set_gives_the_same_solution_in_fewer_iterations() -> None:
+    st = _structure(3, 2)
+    for seed in range(3):
+        qp = build_qp(st, _data(st, seed), compact=True)
+        cold = QpWorkspace()
+        first = cold.solve(qp)
+        active = cold.active_rows()
+        assert first.solved and active is not None and active.size > 0
+        seeded = QpWorkspace().solve(qp, active=active)
+        assert seeded.solved and seeded.u is not None and first.u is not None
+        np.testing.assert_allclose(seeded.u, first.u, atol=1e-8)
+        assert seeded.iterations < first.iterations
+        # A wrong seed costs iterations, never the solution.
+        wrong = QpWorkspace().solve(qp, active=np.arange(0, qp.c.shape[0], 7))
+        assert wrong.solved and wrong.u is not None
+        np.testing.assert_allclose(wrong.u, first.u, atol=1e-6)
+
+
+def test_the_local_controllers_seed_each_first_solve_and_apply_the_same_inputs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from groundstation.control import admm
+    from groundstation.control.dmpc import DmpcController
+    from sim.runner import run_scenario
+    from sim.scenario import load_builtin, with_overrides
+
+    scenario = with_overrides(load_builtin("paper"), rho=50.0)
+    n = scenario.initial_state.n
+
+    def run() -> tuple[np.ndarray, int]:
+        ctrl = DmpcController(scenario.flock, scenario.admm, n)
+        iterations = 0
+        original = QpWorkspace.solve
+
+        def counting(self: QpWorkspace, qp: QpMatrices, **kw: object) -> QpSolution:
+            nonlocal iterations
+            sol = original(self, qp, **kw)  # type: ignore[arg-type]
+            iterations += sol.iterations
+            return sol
+
+        monkeypatch.setattr(QpWorkspace, "solve", counting)
+        records = run_scenario(scenario, ctrl, steps=60).records
+        monkeypatch.undo()
+        return np.array([r.input_mps2 for r in records]), iterations
+
+    seeded, with_seed = run()
+    monkeypatch.setattr(admm.LocalController, "_previous_active", lambda self, ws: None)
+    cold, without = run()
+    np.testing.assert_allclose(seeded, cold, atol=1e-7)
+    assert with_seed < 0.9 * without  # 0.86 over these 60 forming steps; fewer once formed
