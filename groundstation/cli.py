@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,6 +26,7 @@ from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.errors import GroundStationError
 
 if TYPE_CHECKING:
+    from groundstation.control.gap import CostGap
     from groundstation.control.types import StepRecord
     from groundstation.runtime.station import FlightSummary
     from sim.runner import RunResult
@@ -93,7 +95,12 @@ def _cmd_scenarios(_: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from groundstation.control.dmpc import DmpcController
+    from groundstation.control.types import FlockState
     from groundstation.log.mcap_log import FlightLogWriter, run_metadata
+    from groundstation.runtime.gap import TOPIC_COST_GAP, GapMonitor, cost_gap_payload
     from sim.runner import run_scenario
     from sim.scenario import resolve_scenario, with_overrides
 
@@ -117,6 +124,17 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             extra={"seed": str(sc.seed)},
         )
         writer = FlightLogWriter(args.log, metadata=meta)
+    dmpc = ctrl if isinstance(ctrl, DmpcController) and args.cost_gap_every > 0 else None
+    gaps = GapMonitor(sc.flock, args.cost_gap_every) if dmpc is not None else None
+    found: list[CostGap] = []
+
+    def log_gaps(new: list[CostGap]) -> None:
+        found.extend(new)
+        if writer is None:
+            return
+        for g in new:
+            writer.write_event(TOPIC_COST_GAP, cost_gap_payload(g), g.k * sc.flock.sample_time_s)
+
     try:
         with _progress(err) as progress:
             task = progress.add_task(f"{sc.name} / {ctrl.name}", total=sc.steps)
@@ -124,14 +142,34 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             def on_step(record: StepRecord) -> None:
                 if writer is not None:
                     writer.write_step(record)
+                if gaps is not None and dmpc is not None:
+                    state = FlockState(record.position_m, record.velocity_mps)
+                    plans = np.stack(
+                        [
+                            r.plan_mps2 if r.nominal_mps2 is None else r.nominal_mps2
+                            for r in dmpc.last_results
+                        ]
+                    )
+                    gaps.offer(record.k, state, record.reference, record.obstacles, plans)
+                    log_gaps(gaps.results())
                 progress.advance(task)
 
             result = run_scenario(sc, ctrl, on_step=on_step)
+            if gaps is not None:
+                log_gaps(gaps.results(wait_s=10.0))
     finally:
+        if gaps is not None:
+            gaps.close()
         if writer is not None:
             writer.close()
     alpha = lemma1_bounds(DoubleIntegrator(sc.flock.dim, sc.flock.sample_time_s), sc.admm.epsilon)
-    out.print(summary_table(result, alpha.alpha_m if ctrl.name == "dmpc" else 0.0))
+    out.print(
+        summary_table(
+            result,
+            alpha.alpha_m if ctrl.name == "dmpc" else 0.0,
+            gaps=found if gaps is not None else None,
+        )
+    )
     if args.log is not None:
         out.print(f"log: {args.log}")
     if args.plots is not None:
@@ -153,8 +191,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def summary_table(result: RunResult, alpha_m: float) -> Table:
-    """The run summary printed by ``simulate``."""
+def summary_table(
+    result: RunResult, alpha_m: float, *, gaps: Sequence[CostGap] | None = None
+) -> Table:
+    """The run summary printed by ``simulate`` (with the cost gaps to centralized MPC
+    sampled in the background, if any)."""
     from groundstation.control.metrics import summarize
 
     sc = result.scenario
@@ -185,6 +226,37 @@ def summary_table(result: RunResult, alpha_m: float) -> Table:
         ),
         ("solver per step, median [ms]", f"{met.median_solver_ms:.1f}", ""),
     ]
+    bounds = [r.stats.separation_bound_m for r in result.records]
+    if any(math.isfinite(b) for b in bounds):
+        rows.insert(
+            1,
+            (
+                "separation by construction, min [m]",
+                f"{min(bounds):.3f}",
+                f">= {f.r_sep_m:.3f}",
+            ),
+        )
+        changed = sum(r.stats.filtered - r.stats.kept for r in result.records)
+        kept = sum(r.stats.kept for r in result.records)
+        relaxed = sum(r.stats.relaxed for r in result.records)
+        steps = len(result.records) * result.scenario.initial_state.n
+        rows.append(
+            (
+                "safety filter: changed / kept / relaxed",
+                f"{changed} / {kept} / {relaxed} of {steps}",
+                "",
+            )
+        )
+    if gaps is not None:
+        from groundstation.runtime.gap import median_gap
+
+        rows.append(
+            (
+                "cost gap to centralized MPC, median",
+                f"{100.0 * median_gap(gaps):+.1f} % ({len(gaps)} samples)",
+                "",
+            )
+        )
     for name, value, bound in rows:
         table.add_row(escape(name), value, escape(bound))
     return table
@@ -501,6 +573,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rho", type=float, default=None, help="override the ADMM penalty ρ of (10)")
     p.add_argument("--log", type=Path, default=None, help="write the run as an MCAP file")
     p.add_argument("--plots", type=Path, default=None, help="write Figs. 1-5 into this folder")
+    p.add_argument(
+        "--cost-gap-every",
+        type=int,
+        default=10,
+        metavar="N",
+        help="DMPC: every N steps, solve centralized MPC for the same step in a background "
+        "process and report the cost gap (0: off; default 10)",
+    )
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("montecarlo", help="compare controllers over random runs (Figs. 6-8)")

@@ -115,12 +115,18 @@ def _vector_schema(description: str) -> JsonDict:
     }
 
 
-def _object(title: str, properties: JsonDict, *, description: str = "") -> JsonDict:
+def _object(
+    title: str,
+    properties: JsonDict,
+    *,
+    description: str = "",
+    required: Iterable[str] | None = None,
+) -> JsonDict:
     schema: JsonDict = {
         "title": title,
         "type": "object",
         "properties": properties,
-        "required": list(properties),
+        "required": list(properties) if required is None else list(required),
         "additionalProperties": False,
     }
     if description:
@@ -220,8 +226,24 @@ STATS_SCHEMA: Final = _object(
         "solver_ms": _number_or_null(),
         "fallbacks": {"type": "integer", "minimum": 0},
         "infeasible": {"type": "integer", "minimum": 0},
+        "filtered": {"type": "integer", "minimum": 0},
+        "kept": {"type": "integer", "minimum": 0},
+        "relaxed": {"type": "integer", "minimum": 0},
+        "separation_bound_m": _number_or_null(),
     },
     description="Cost and outcome of the control step at sample k",
+    # The safety filter's counts came in format 1 too, later: older logs lack them.
+    required=(
+        "k",
+        "t",
+        "iterations",
+        "residual",
+        "converged",
+        "compute_ms",
+        "solver_ms",
+        "fallbacks",
+        "infeasible",
+    ),
 )
 
 EVENT_SCHEMA: Final = {"type": "object"}
@@ -482,6 +504,10 @@ def _step_payloads(record: StepRecord) -> dict[str, JsonDict]:
             "solver_ms": _finite_or_none(stats.solver_ms),
             "fallbacks": int(stats.fallbacks),
             "infeasible": int(stats.infeasible),
+            "filtered": int(stats.filtered),
+            "kept": int(stats.kept),
+            "relaxed": int(stats.relaxed),
+            "separation_bound_m": _finite_or_none(stats.separation_bound_m),
         },
     }
 
@@ -1083,6 +1109,10 @@ def _nan_if_null(value: float | None) -> float:
     return math.nan if value is None else float(value)
 
 
+def _inf_if_null(value: float | None) -> float:
+    return math.inf if value is None else float(value)
+
+
 def _record_from_payloads(step: Mapping[str, JsonDict]) -> StepRecord:
     """Rebuild a StepRecord from the JSON payloads of one step (inverse of _step_payloads)."""
     state, stats = step[TOPIC_STATE], step[TOPIC_STATS]
@@ -1118,6 +1148,10 @@ def _record_from_payloads(step: Mapping[str, JsonDict]) -> StepRecord:
             solver_ms=_nan_if_null(stats["solver_ms"]),
             fallbacks=int(stats["fallbacks"]),
             infeasible=int(stats["infeasible"]),
+            filtered=int(stats.get("filtered", 0)),
+            kept=int(stats.get("kept", 0)),
+            relaxed=int(stats.get("relaxed", 0)),
+            separation_bound_m=_inf_if_null(stats.get("separation_bound_m")),
         ),
         fallback_mask=np.array([bool(v["fallback"]) for v in vehicles], dtype=bool),
     )
