@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -486,15 +486,20 @@ def half_slack(
     return np.einsum("jm,jm->j", eta, first_position_m[None] - mids) - 0.5 * r_sep_m
 
 
-def separation_bound(half_slacks: Sequence[Sequence[tuple[int, float]]], r_sep_m: float) -> float:
+def separation_bound(
+    half_slacks: Mapping[int, Sequence[tuple[int, float]]] | Sequence[Sequence[tuple[int, float]]],
+    r_sep_m: float,
+) -> float:
     """min over pairs (i, j) that both report of r + s_ij + s_ji: the distance the safety
     filter guarantees at the executed step (inf without such pairs).
 
     Args:
-        half_slacks: Per vehicle i, (j, s_ij) for each vehicle j in its range.
+        half_slacks: Per vehicle i (a mapping by vehicle, or a sequence indexed by it),
+            (j, s_ij) for each vehicle j in its range.
         r_sep_m: The separation the halves keep (r_n).
     """
-    slack = {(i, j): s for i, pairs in enumerate(half_slacks) for j, s in pairs}
+    items = half_slacks.items() if isinstance(half_slacks, Mapping) else enumerate(half_slacks)
+    slack = {(i, j): s for i, pairs in items for j, s in pairs}
     bound = math.inf
     for (i, j), s in slack.items():
         other = slack.get((j, i))

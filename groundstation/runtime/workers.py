@@ -22,6 +22,8 @@ behind.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import threading
 import time
 import traceback
@@ -38,7 +40,7 @@ from groundstation.control.admm import (
     StateAnnouncement,
     stopping_vehicles,
 )
-from groundstation.control.committed import in_range, safety_range_m
+from groundstation.control.committed import in_range, safety_range_m, separation_bound
 from groundstation.control.dmpc import DmpcController
 from groundstation.control.graph import neighbour_sets
 from groundstation.control.model import DoubleIntegrator
@@ -367,6 +369,11 @@ class FlockStepResult:
         solver_ms: Time inside QP solvers, summed over workers.
         vehicle_iterations: Vehicle index → ADMM iterations (solves of P_i) its worker
             ran, for every worker that answered in time.
+        results: Vehicle index → its local controller's result (plans, the safety
+            filter's outcome), for every worker that answered in time.
+        separation_bound_m: What the safety filter guarantees between the executed
+            positions of the pairs that both answered
+            (:func:`~groundstation.control.committed.separation_bound`); inf without.
     """
 
     inputs: Mapping[int, FloatArray]
@@ -379,6 +386,16 @@ class FlockStepResult:
     compute_ms: float
     solver_ms: float
     vehicle_iterations: Mapping[int, int]
+    results: Mapping[int, LocalResult] = dataclasses.field(default_factory=dict)
+    separation_bound_m: float = math.inf
+
+    @property
+    def filter_counts(self) -> tuple[int, int, int]:
+        """(changed, kept, relaxed): vehicles whose safety filter changed ADMM's first
+        input, that flew their previous commitment, whose filter relaxed rows."""
+        rs = self.results.values()
+        kept = sum(r.kept for r in rs)
+        return sum(r.filtered for r in rs) - kept, kept, sum(r.relaxed for r in rs)
 
 
 _PROCESS_ENDED = "RuntimeError: the controller process of this vehicle ended"
@@ -695,6 +712,7 @@ class ThreadedDmpc:
                 if on_result is not None:
                     on_result(got)
         inputs = {i: r.result.input_mps2 for i, r in finished.items() if r.result is not None}
+        results = {i: r.result for i, r in finished.items() if r.result is not None}
         return FlockStepResult(
             inputs=inputs,
             fallback={i: r.result.fallback for i, r in finished.items() if r.result is not None},
@@ -706,6 +724,11 @@ class ThreadedDmpc:
             compute_ms=1e3 * (self._clock() - start),
             solver_ms=sum(r.result.solver_ms for r in finished.values() if r.result is not None),
             vehicle_iterations={i: r.iterations for i, r in finished.items()},
+            results=results,
+            separation_bound_m=separation_bound(
+                {i: r.half_slack_m for i, r in results.items()},
+                flock.r_sep_m + self.admm.margin_m,
+            ),
         )
 
 

@@ -47,6 +47,14 @@ def _run_both(scenario, steps: int, processes: int = 1):
             u = np.vstack([res.inputs[i] for i in range(n)])
             worst = max(worst, float(np.max(np.abs(u - out.input_mps2))))
             assert res.iterations == out.stats.iterations
+            # The safety filter's certificate is the same, and so are its counts.
+            assert res.separation_bound_m == pytest.approx(out.stats.separation_bound_m, abs=1e-9)
+            changed, kept, relaxed = res.filter_counts
+            assert (changed + kept, kept, relaxed) == (
+                out.stats.filtered,
+                out.stats.kept,
+                out.stats.relaxed,
+            )
             each = [c.iteration for c in ref.controllers]
             assert [res.vehicle_iterations[i] for i in range(n)] == each
             local_stops += len(set(each)) > 1
