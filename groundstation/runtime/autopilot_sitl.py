@@ -303,6 +303,26 @@ def fleet_plan(mission: Mission, autopilot: Autopilot) -> tuple[InstancePlan, ..
     return tuple(plans)
 
 
+def mission_parameters(mission: Mission, autopilot: Autopilot) -> dict[str, float]:
+    """Parameter values that meet the mission's ``[parameters.<autopilot>]`` rules: each
+    SITL vehicle started for a mission is configured as the mission requires, as an
+    operator would have configured a real one. A rule's exact value; the first of
+    ``one_of``; the middle of two bounds, else the one bound given."""
+    out: dict[str, float] = {}
+    for rule in mission.parameters.for_autopilot(autopilot):
+        if rule.equals is not None:
+            out[rule.name] = rule.equals
+        elif rule.one_of:
+            out[rule.name] = rule.one_of[0]
+        elif rule.minimum is not None and rule.maximum is not None:
+            out[rule.name] = 0.5 * (rule.minimum + rule.maximum)
+        elif rule.minimum is not None:
+            out[rule.name] = rule.minimum
+        elif rule.maximum is not None:
+            out[rule.name] = rule.maximum
+    return out
+
+
 # --------------------------------------------------------------------------- ports
 
 
@@ -1328,7 +1348,8 @@ class AutopilotFleet:
         workdir: Parent of the per-vehicle working directories (created; a new
             temporary directory when None). Reused directories are wiped per vehicle.
         parameters: Autopilot parameters set at boot, by name (ArduCopter: a defaults
-            file after copter.parm; PX4: ``PX4_PARAM_*``).
+            file after copter.parm; PX4: ``PX4_PARAM_*``), over those the mission
+            requires (:func:`mission_parameters`).
         fast_boot: ArduCopter only: boot at ``ARDUPILOT_FAST_SPEEDUP`` until the EKF
             uses GPS, then run at speed 1 (for tests; a benchmark of readiness boots
             at 1).
@@ -1358,7 +1379,7 @@ class AutopilotFleet:
         self.autopilot: Autopilot = autopilot
         self.plans = fleet_plan(mission, autopilot)
         self.binary = binary or find_autopilot(autopilot)
-        self.parameters = dict(parameters or {})
+        self.parameters = {**mission_parameters(mission, autopilot), **(parameters or {})}
         self.fast_boot = fast_boot and autopilot == "ardupilot"
         self.root = (
             Path(workdir)
@@ -2042,6 +2063,17 @@ def start_sitl(mission: Mission, kind: str, extra_args: Sequence[str] = ()) -> S
 # --------------------------------------------------------------------------- namespaces
 
 
+# The holder: bring up loopback (SIOCSIFFLAGS: IFF_UP | IFF_LOOPBACK | IFF_RUNNING; no
+# need for iproute2), say so, then live until stdin closes.
+_HOLDER = """
+import fcntl, socket, struct, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+fcntl.ioctl(s, 0x8914, struct.pack("16sH22x", b"lo", 0x1 | 0x8 | 0x40))
+print("up", flush=True)
+sys.stdin.read()
+"""
+
+
 class PrivateNetwork:
     """A network namespace of its own with only loopback, held open by a small process.
 
@@ -2053,12 +2085,12 @@ class PrivateNetwork:
     or when this process dies.
 
     Raises:
-        AutopilotSitlError: ``unshare``, ``nsenter`` or ``ip`` is missing, or the
+        AutopilotSitlError: ``unshare`` or ``nsenter`` (util-linux) is missing, or the
             kernel refuses the namespace (the reason is in the message).
     """
 
     def __init__(self) -> None:
-        missing = [tool for tool in ("unshare", "nsenter", "ip") if shutil.which(tool) is None]
+        missing = [tool for tool in ("unshare", "nsenter") if shutil.which(tool) is None]
         if missing:
             raise AutopilotSitlError(f"no private network namespace: {', '.join(missing)} missing")
         root = os.geteuid() == 0
@@ -2066,7 +2098,7 @@ class PrivateNetwork:
             ["unshare", "--net"] if root else ["unshare", "--user", "--map-root-user", "--net"]
         )
         self._holder = subprocess.Popen(
-            [*unshare, "sh", "-c", "ip link set lo up && echo up && exec cat >/dev/null"],
+            [*unshare, sys.executable, "-c", _HOLDER],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -2146,6 +2178,7 @@ __all__ = [
     "fleet_plan",
     "main",
     "mission_autopilot",
+    "mission_parameters",
     "private_network_missing",
     "read_positions",
     "read_reports",
