@@ -15,6 +15,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from groundstation import __version__
+from groundstation.control.committed import safety_range_m
 from groundstation.control.factory import CONTROLLERS, make_controller
 from groundstation.control.model import (
     DoubleIntegrator,
@@ -62,13 +63,21 @@ def paper_warnings(flock: FlockParams, admm: AdmmParams) -> list[str]:
         else:
             out.append(msg + '; running the untightened controller (admm.tightening = "none")')
     if not assumption2_holds(flock):
-        hint = (
-            " (admm.avoid_uncoordinated is on: mates within that reach are avoided as"
-            " moving obstacles)"
-            if admm.avoid_uncoordinated
-            else "; admm.avoid_uncoordinated = true avoids mates within that reach as"
-            " moving obstacles"
-        )
+        if admm.safety_filter:
+            hint = (
+                f" (the safety filter exchanges commitments within "
+                f"{safety_range_m(flock):.3g} m: executed steps keep r_n anyway)"
+            )
+        elif admm.avoid_uncoordinated:
+            hint = (
+                " (admm.avoid_uncoordinated is on: mates within that reach are avoided as"
+                " moving obstacles)"
+            )
+        else:
+            hint = (
+                "; admm.avoid_uncoordinated = true avoids mates within that reach as"
+                " moving obstacles, admm.safety_filter = true keeps r_n by construction"
+            )
         out.append(assumption2_message(flock) + hint)
     return out
 
