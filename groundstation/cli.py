@@ -441,11 +441,13 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
     write_summary(summaries, curves, t_s, args.out / "montecarlo.json", scenario=sc)
     write_summary(summaries, curves, t_s, args.out / "montecarlo.csv")
     study = f"{args.runs} runs of {sc.name}, ρ = {sc.admm.rho:g}"
+    floors = {s.label: s.floor_m for s in summaries}
     paths = plot_monte_carlo(
         curves,
         t_s,
         args.out,
         subtitle=f"{study}, cap of {sc.admm.max_iterations} ADMM iterations",
+        floors=floors,
     )
     table = Table(title=f"Monte Carlo: {study}, {steps} steps each")
     for col in (
@@ -454,10 +456,13 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
         "v(k) mean",
         "|E| mean",
         "min sep [m]",
-        "violations",
+        "steps < floor",
+        "runs < floor",
+        "kept / vehicle-steps",
         "fallbacks",
     ):
         table.add_column(escape(col), justify="right")
+    n_vehicles = sc.initial_state.n
     by_case: dict[str, list[RunSummary]] = {}
     for s in summaries:
         by_case.setdefault(s.label, []).append(s)
@@ -472,6 +477,8 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
             f"{sum(r.mean_edges for r in rows) / len(rows):.2f}",
             f"{min(r.min_separation_m for r in rows):.3f}",
             str(sum(r.separation_violations for r in rows)),
+            str(sum(r.separation_violations > 0 for r in rows)),
+            f"{sum(r.safety_kept for r in rows)} / {sum(r.steps for r in rows) * n_vehicles}",
             str(sum(r.total_fallbacks for r in rows)),
         )
     out.print(table)

@@ -55,6 +55,11 @@ class RunSummary:
     mean_vehicle_iterations: float
     total_fallbacks: int
     median_compute_ms: float
+    floor_m: float = 0.0
+    safety_kept: int = 0
+    safety_changed: int = 0
+    safety_relaxed: int = 0
+    min_separation_bound_m: float = float("inf")
 
 
 def paper_cases(epsilons: Sequence[float] = (0.1, 0.5, 1.0)) -> tuple[Case, ...]:
@@ -89,6 +94,11 @@ def run_case(scenario: Scenario, case: Case, seed: int, steps: int) -> tuple[Run
         mean_vehicle_iterations=met.mean_vehicle_iterations,
         total_fallbacks=met.total_fallbacks,
         median_compute_ms=met.median_compute_ms,
+        floor_m=floor + 1e-6,
+        safety_kept=sum(r.stats.kept for r in result.records),
+        safety_changed=sum(r.stats.filtered - r.stats.kept for r in result.records),
+        safety_relaxed=sum(r.stats.relaxed for r in result.records),
+        min_separation_bound_m=min(r.stats.separation_bound_m for r in result.records),
     )
     return summary, {key: np.asarray(series[key]) for key in (*SERIES, "t_s")}
 
@@ -143,6 +153,9 @@ def monte_carlo(
             stack = np.vstack([s[key] for s in runs_series])
             curves[label][key] = stack.mean(axis=0)
             curves[label][f"{key}_std"] = stack.std(axis=0)
+        # The separation figure shows the worst run at each step, not only the mean.
+        stack = np.vstack([s["min_separation_m"] for s in runs_series])
+        curves[label]["min_separation_m_min"] = stack.min(axis=0)
     summaries.sort(key=lambda s: (s.label, s.seed))
     return summaries, curves, t_s
 

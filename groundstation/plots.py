@@ -433,8 +433,11 @@ def plot_monte_carlo(
     *,
     prefix: str = "fig",
     subtitle: str | None = None,
+    floors: Mapping[str, float] | None = None,
 ) -> list[Path]:
-    """Write the paper's Figs. 6-8: Monte Carlo means per controller.
+    """Write the paper's Figs. 6-8: Monte Carlo means per controller (and, where the
+    curves have ``"min_separation_m"``, a separation figure against the ``floors``:
+    label → r_n − α).
 
     Args:
         curves: ``{controller label: {"tracking_error": (K,), "deviation_energy": (K,),
@@ -446,8 +449,8 @@ def plot_monte_carlo(
         subtitle: A second title line (e.g. the scenario and its ρ).
 
     Returns:
-        Paths of ``{prefix}6_tracking_error.png``, ``{prefix}7_deviation_energy.png``
-        and ``{prefix}8_edges.png``.
+        Paths of ``{prefix}6_tracking_error.png``, ``{prefix}7_deviation_energy.png``,
+        ``{prefix}8_edges.png`` (and ``{prefix}_separation.png``).
 
     Raises:
         ValueError: No controllers, a missing curve, or a curve whose shape is not (K,).
@@ -487,7 +490,50 @@ def plot_monte_carlo(
         _time_axis(ax)
         _legend(ax, len(curves))
         paths.append(_save(fig, Path(out_dir) / f"{prefix}{number}_{key}.png"))
+    if all("min_separation_m" in series for series in curves.values()):
+        paths.append(
+            _plot_monte_carlo_separation(
+                curves, t, Path(out_dir) / f"{prefix}_separation.png", subtitle, floors
+            )
+        )
     return paths
+
+
+def _plot_monte_carlo_separation(
+    curves: Mapping[str, Mapping[str, np.ndarray]],
+    t: np.ndarray,
+    path: Path,
+    subtitle: str | None,
+    floors: Mapping[str, float] | None,
+) -> Path:
+    """The flock's smallest separation at each step: mean over runs and the worst run,
+    per controller, against r_n and each controller's floor r_n − α."""
+    fig, (ax,) = _figure()
+    colors = _vehicle_colors(len(curves))
+    for color, (label, series) in zip(colors, curves.items(), strict=True):
+        ax.plot(t, np.asarray(series["min_separation_m"]), color=color, lw=1.3, label=label)
+        worst = series.get("min_separation_m_min")
+        if worst is not None:
+            ax.plot(t, np.asarray(worst), color=color, lw=0.9, ls=":")
+    by_floor: dict[float, list[str]] = {}
+    for label, floor in (floors or {}).items():
+        by_floor.setdefault(round(float(floor), 3), []).append(label)
+    for floor, labels in sorted(by_floor.items(), reverse=True):
+        ax.axhline(floor, color="0.35", lw=0.8, ls="--")
+        ax.annotate(
+            f"{floor:.2f} m: {', '.join(labels)}",
+            (t[0], floor),
+            fontsize=7,
+            ha="left",
+            va="bottom",
+            color="0.35",
+        )
+    title = "Smallest separation of the flock: mean over runs (solid), worst run (dotted)"
+    ax.set_title(title if subtitle is None else f"{title}\n{subtitle}")
+    ax.set_ylabel("min_ij ||q_i − q_j|| (m)")
+    _time_axis(ax)
+    _legend(ax, len(curves))
+    return _save(fig, path)
 
 
 SCALING_KEYS: Final = ("n", "horizon", "per_vehicle_ms", "mean_admm_iterations")

@@ -88,9 +88,9 @@ class AdmmParams:
             False: the paper's controller alone.
     """
 
-    rho: float = 1000.0
+    rho: float = 70.0
     max_iterations: int = 10
-    epsilon: float = 0.1
+    epsilon: float = 0.5
     tightening: Tightening = "none"
     warm_start_multipliers: bool = True
     separation: SeparationMode = "coupled"

@@ -351,8 +351,7 @@ def test_an_early_stop_of_12_at_large_rho_leaves_the_flock_loose() -> None:
     raw["scenario"] = {"name": "five", "steps": 120, "seed": 1}
     raw["vehicles"] = {"random": {"count": 5, "center_m": [0.0, 0.0], "spread_m": 7.0}}
     raw["obstacles"] = []
-    base = scenario_from_mapping(raw, "<test>")
-    assert base.admm.rho == 1000.0
+    base = with_overrides(scenario_from_mapping(raw, "<test>"), rho=1000.0)
     nearest = {}
     tail = {}
     for eps in (0.1, 0.001):
@@ -454,7 +453,10 @@ def test_local_stop_lets_a_converged_group_stop_while_a_far_group_iterates() -> 
     assert not set(neighbour_sets(state.position_m, paper.flock.r_comm_m)[0]) - {1}
     counts = {}
     for stop in ("global", "local"):
-        admm = AdmmParams(**{**_admm_fields(paper.admm), "stop": stop})
+        # ρ = 1000 and the paper's ε = 0.1: the pair converges in one iteration there.
+        admm = AdmmParams(
+            **{**_admm_fields(paper.admm), "stop": stop, "rho": 1000.0, "epsilon": 0.1}
+        )
         ctrl = DmpcController(paper.flock, admm, state.n)
         out = ctrl.step(state, reference, ())
         counts[stop] = [c.iteration for c in ctrl.controllers]

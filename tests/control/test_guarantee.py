@@ -14,7 +14,10 @@ from sim.scenario import load_builtin
 def test_the_papers_numbers_break_lemma_1_and_assumption_2_and_the_filter_covers_both() -> None:
     paper = load_builtin("paper")
     g = guarantees(paper.flock, paper.admm)
-    assert not g.lemma1_holds and g.eta1_mps2 == pytest.approx(20.2, abs=0.1)
+    assert not g.lemma1_holds and g.eta1_mps2 > paper.flock.max_accel_mps2
+    assert guarantees(paper.flock, dataclasses.replace(paper.admm, epsilon=0.1)).eta1_mps2 == (
+        pytest.approx(20.2, abs=0.1)
+    )
     assert not g.assumption2_holds and g.assumption2_range_m == pytest.approx(14.6)
     assert g.safety_filter and g.separation_by_construction
     assert g.safety_range_m == pytest.approx(14.0)

@@ -137,7 +137,8 @@ def test_paper_values() -> None:
     assert (f.dim, f.sample_time_s, f.horizon) == (2, 0.1, 15)
     assert (f.max_speed_mps, f.max_accel_mps2) == (3.0, 2.0)
     assert (f.r_sep_m, f.r_obs_m, f.r_comm_m) == (5.0, 5.0, 7.0)
-    assert (s.admm.epsilon, s.admm.max_iterations) == (0.1, 10)
+    # The paper's cap; ρ and ε as tuned with the safety filter (docs/paper-notes.md).
+    assert (s.admm.epsilon, s.admm.max_iterations, s.admm.rho) == (0.5, 10, 70.0)
     assert s.initial_state.n == 10 and s.steps == 300
     assert s.reference.stacked().tolist() == [0.0, 0.0, 1.0, 1.0]
     assert len(s.obstacles) == 1
