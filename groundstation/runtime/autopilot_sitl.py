@@ -71,6 +71,7 @@ from typing import Any, Literal, TextIO, cast
 
 import numpy as np
 
+from bridges.mavlink.modes import decode_mode
 from groundstation.errors import ConfigError, GroundStationError
 from groundstation.geodesy import (
     DEFAULT_WORLD_ORIGIN,
@@ -820,7 +821,8 @@ class _Monitor:
             monitor's address from the monitor's first datagram.
         report_path: The JSONL file of every report.
         started_s: ``time.monotonic()`` when the instance started.
-        fast_boot: ArduCopter: set SIM_SPEEDUP to 1 once the EKF uses GPS.
+        fast_boot: ArduCopter booted fast: :meth:`finish_fast_boot` sets SIM_SPEEDUP to 1
+            once the EKF uses GPS.
     """
 
     def __init__(
@@ -842,7 +844,6 @@ class _Monitor:
         self._sock = sock
         self._destination = destination
         self._started_s = started_s
-        self._fast_boot = fast_boot
         self._parser = mavlink2.MAVLink(None, srcSystem=MONITOR_SYSID, srcComponent=MONITOR_COMPID)
         self._parser.robust_parsing = True
         self._encoder = mavlink2.MAVLink(None, srcSystem=MONITOR_SYSID, srcComponent=MONITOR_COMPID)
@@ -922,8 +923,6 @@ class _Monitor:
             self._handle(msg)
 
     def _handle(self, msg: Any) -> None:
-        from bridges.mavlink.modes import decode_mode
-
         now = time.monotonic()
         wall = time.time()
         r = self._report
@@ -1863,6 +1862,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fast-boot", action="store_true", help="ArduCopter: boot at speedup 10")
     ap.add_argument("--wait-ready", action="store_true", help="wait until every EKF is ready")
     ap.add_argument("--start-timeout", type=float, default=90.0, help="seconds per start step")
+    ap.add_argument(
+        "--own-session",
+        action="store_true",
+        help="leave the terminal's process group: a Ctrl-C there is for the parent station",
+    )
     return ap
 
 
@@ -1915,6 +1919,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.own_session:
+        os.setsid()  # the parent lands the vehicles on a Ctrl-C; the autopilots fly on
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
@@ -2010,6 +2016,7 @@ class AutopilotSitlProcess(SimProcess):
             autopilot,
             "--start-timeout",
             f"{start_timeout_s:g}",
+            "--own-session",
         ]
         if workdir is not None:
             argv += ["--workdir", str(workdir)]
