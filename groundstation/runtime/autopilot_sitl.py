@@ -1739,6 +1739,12 @@ class ReportedFlight:
         i, j = np.triu_indices(n, 1)
         return np.linalg.norm(xy[:, i] - xy[:, j], axis=2).min(axis=1)
 
+    def pair_distances_m(self, a: str, b: str) -> FloatArray:
+        """(K,) the horizontal distance between vehicles ``a`` and ``b`` at each grid time."""
+        i, j = self.vehicles.index(a), self.vehicles.index(b)
+        xy = self.position_enu_m[:, :, :2]
+        return np.asarray(np.linalg.norm(xy[:, i] - xy[:, j], axis=1), dtype=np.float64)
+
     def closest(self) -> tuple[float, str, str, float]:
         """(distance m, vehicle, vehicle, time s from the start) of the closest approach."""
         xy = self.position_enu_m[:, :, :2]
