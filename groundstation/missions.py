@@ -9,7 +9,7 @@ a fence that does not contain the start positions is a
     [mission]        name (str), pose_source ("mavlink"), setpoint_rate_hz (>= 10),
                      connect_timeout_s, ready_timeout_s, command_timeout_s,
                      altitude_gain (1/s, vertical hold), controller_processes
-                     (0: one per CPU)
+                     (0: one per CPU), cost_gap_every (cycles; 0: off)
     [flock]          FlockParams by name (dim must be 2: the flock flies in the
                      horizontal plane at the takeoff altitude); sample_time_s is the
                      control period
@@ -147,6 +147,9 @@ class MissionSettings:
         controller_processes: Processes that run the controller workers, the station's
             included (vehicle i in process i mod this); 0: one per CPU the station may
             use, at most one per vehicle (:mod:`groundstation.runtime.shards`).
+        cost_gap_every: While flocking, every this many control cycles, solve
+            centralized MPC for the same step in a background process and report the
+            cost gap of DMPC's plans to it (:mod:`groundstation.runtime.gap`); 0: off.
     """
 
     name: str = "mission"
@@ -158,6 +161,7 @@ class MissionSettings:
     altitude_gain: float = 1.0
     takeoff_tolerance_m: float = 0.15
     controller_processes: int = 0
+    cost_gap_every: int = 10
 
 
 @dataclass(frozen=True, slots=True)
@@ -475,6 +479,7 @@ _SETTINGS_RULES = {
     "altitude_gain": (lambda v: v > 0.0, "must be > 0"),
     "takeoff_tolerance_m": (lambda v: v > 0.0, "must be > 0"),
     "controller_processes": (lambda v: 0 <= v <= 64, "must be in [0, 64] (0: one per CPU)"),
+    "cost_gap_every": (lambda v: v >= 0, "must be >= 0 (0: off)"),
 }
 
 

@@ -1004,6 +1004,10 @@ class FlightLog:
         solver_ms: (K,) time inside QP solvers in ms.
         fallbacks: (K,) vehicles on a fallback input.
         infeasible: (K,) infeasible or unsolved QPs.
+        separation_bound_m: (K,) what the safety filter guaranteed between executed
+            positions (inf without the filter, or in a log written before it).
+        filter_kept: (K,) vehicles that flew their previous commitment.
+        filter_changed: (K,) vehicles whose filter changed ADMM's first input.
     """
 
     metadata: Mapping[str, str]
@@ -1026,6 +1030,9 @@ class FlightLog:
     solver_ms: FloatArray
     fallbacks: np.ndarray[Any, np.dtype[np.int64]]
     infeasible: np.ndarray[Any, np.dtype[np.int64]]
+    separation_bound_m: FloatArray
+    filter_kept: np.ndarray[Any, np.dtype[np.int64]]
+    filter_changed: np.ndarray[Any, np.dtype[np.int64]]
 
     @property
     def n_steps(self) -> int:
@@ -1102,6 +1109,9 @@ def flight_log_from_records(
         solver_ms=frozen_array([r.stats.solver_ms for r in records]),
         fallbacks=_readonly([r.stats.fallbacks for r in records], np.int64),
         infeasible=_readonly([r.stats.infeasible for r in records], np.int64),
+        separation_bound_m=frozen_array([r.stats.separation_bound_m for r in records]),
+        filter_kept=_readonly([r.stats.kept for r in records], np.int64),
+        filter_changed=_readonly([r.stats.filtered - r.stats.kept for r in records], np.int64),
     )
 
 

@@ -4,18 +4,23 @@
 previous one is done) and solves Problem 1 for it in a child process
 (:class:`~groundstation.control.gap.CentralizedGap`): a centralized solve of a flock
 costs tens of milliseconds and holds its interpreter's lock, so it runs on its own
-interpreter, off the control path. ``offer`` never blocks; results are collected with
-``results`` whenever the caller likes (the log and the dashboard).
+interpreter, off the control path, at the lowest priority. ``offer`` never blocks;
+results are collected with ``results`` whenever the caller likes (the log and the
+dashboard).
 """
 
 from __future__ import annotations
 
-import concurrent.futures
-import functools
+import contextlib
 import math
-import multiprocessing
+import os
+import socket
+import subprocess
+import sys
 import threading
 from collections.abc import Sequence
+from multiprocessing.connection import Connection
+from pathlib import Path
 
 import numpy as np
 
@@ -42,12 +47,6 @@ def cost_gap_payload(gap: CostGap) -> dict[str, float | int | None]:
     }
 
 
-@functools.lru_cache(maxsize=2)
-def _solver(flock: FlockParams, n: int) -> CentralizedGap:
-    """The child process's solver for this flock (built once, warm across samples)."""
-    return CentralizedGap(flock, n)
-
-
 def _evaluate(
     flock: FlockParams,
     k: int,
@@ -56,13 +55,23 @@ def _evaluate(
     reference: Reference,
     obstacles: tuple[Obstacle, ...],
     inputs: FloatArray,
+    solvers: dict[tuple[FlockParams, int], CentralizedGap],
 ) -> CostGap:
     state = FlockState(position_m, velocity_mps)
-    return _solver(flock, state.n).evaluate(k, state, reference, obstacles, inputs)
+    key = (flock, state.n)
+    if key not in solvers:  # built once per flock size, warm across samples
+        solvers.clear()
+        solvers[key] = CentralizedGap(flock, state.n)
+    return solvers[key].evaluate(k, state, reference, obstacles, inputs)
 
 
 class GapMonitor:
     """Cost gaps of DMPC's plans to centralized MPC, one sample every ``every`` steps.
+
+    The child is ``python -m groundstation.runtime.gap FD`` on a socket pair, as the
+    controller processes are (no ``multiprocessing`` start-up, which needs console file
+    descriptors that a terminal dashboard has taken over). It runs at the lowest
+    priority on every CPU (the station pins itself to one).
 
     Args:
         flock: The controller's model, limits and radii.
@@ -74,17 +83,33 @@ class GapMonitor:
             raise ValueError(f"every must be >= 1, got {every}")
         self.flock = flock
         self.every = every
-        # spawn: the station and simulator run threads, which fork would copy mid-state.
-        self._pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=1, mp_context=multiprocessing.get_context("spawn")
-        )
-        self._lock = threading.Lock()  # offer/results may come from different threads
-        self._pending: concurrent.futures.Future[CostGap] | None = None
+        self._got = threading.Condition()  # guards what offer, the reader and results share
+        self._busy = False
         self._done: list[CostGap] = []
         self.skipped = 0
         """Samples not taken because the previous one was still being solved."""
         self.errors: list[str] = []
         """Why samples failed (a gap that cannot be computed is reported, not raised)."""
+        self._conn: Connection | None = None
+        self._process: subprocess.Popen[bytes] | None = None
+        try:
+            ours, theirs = socket.socketpair()
+            env = dict(os.environ)
+            root = str(Path(__file__).resolve().parents[2])  # where groundstation/ is
+            env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+            with theirs:
+                self._process = subprocess.Popen(
+                    [sys.executable, "-m", "groundstation.runtime.gap", str(theirs.fileno())],
+                    pass_fds=(theirs.fileno(),),
+                    stdin=subprocess.DEVNULL,
+                    env=env,
+                )
+            self._conn = Connection(ours.detach())
+        except (OSError, ValueError, subprocess.SubprocessError) as e:
+            self.errors.append(f"cannot start the gap process: {type(e).__name__}: {e}")
+            return
+        self._reader = threading.Thread(target=self._read, name="cost-gap", daemon=True)
+        self._reader.start()
 
     def offer(
         self,
@@ -108,13 +133,13 @@ class GapMonitor:
         """
         if k % self.every:
             return False
-        with self._lock:
-            self._collect()
-            if self._pending is not None:
+        with self._got:
+            if self._conn is None:
+                return False
+            if self._busy:
                 self.skipped += 1
                 return False
-            self._pending = self._pool.submit(
-                _evaluate,
+            request = (
                 self.flock,
                 k,
                 np.array(state.position_m),
@@ -123,33 +148,83 @@ class GapMonitor:
                 tuple(obstacles),
                 np.array(inputs, dtype=float),
             )
+            try:
+                self._conn.send(request)
+            except (OSError, ValueError) as e:
+                self.errors.append(f"the gap process is gone: {e}")
+                self._conn = None
+                return False
+            self._busy = True
         return True
 
-    def _collect(self) -> None:
-        pending = self._pending
-        if pending is None or not pending.done():
-            return
-        self._pending = None
-        try:
-            self._done.append(pending.result())
-        except Exception as e:  # reported, never raised into the control loop
-            self.errors.append(f"{type(e).__name__}: {e}")
+    def _read(self) -> None:
+        conn = self._conn
+        assert conn is not None
+        while True:
+            try:
+                answer = conn.recv()
+            except (EOFError, OSError):
+                with self._got:
+                    if self._conn is not None:
+                        self.errors.append("the gap process ended")
+                    self._conn = None
+                    self._busy = False
+                    self._got.notify_all()
+                return
+            with self._got:
+                self._busy = False
+                if isinstance(answer, CostGap):
+                    self._done.append(answer)
+                else:
+                    self.errors.append(str(answer))
+                self._got.notify_all()
 
     def results(self, *, wait_s: float = 0.0) -> list[CostGap]:
         """The gaps computed since the last call (waiting up to ``wait_s`` for one in
         progress)."""
-        with self._lock:
-            pending = self._pending
-        if pending is not None and wait_s > 0.0:
-            concurrent.futures.wait([pending], timeout=wait_s)
-        with self._lock:
-            self._collect()
+        with self._got:
+            if self._busy and wait_s > 0.0:
+                self._got.wait_for(lambda: not self._busy, timeout=wait_s)
             out, self._done = self._done, []
         return out
 
     def close(self) -> None:
         """End the child process (a sample in progress is abandoned)."""
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        with self._got:
+            conn, self._conn = self._conn, None
+        if conn is not None:
+            with contextlib.suppress(OSError):
+                conn.close()
+        if self._process is not None:
+            self._process.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self._process.wait(5.0)
+
+
+def _serve(conn: Connection) -> None:
+    """The child: answer each request with a :class:`CostGap` or an error text."""
+    with contextlib.suppress(OSError):
+        os.nice(19)  # the station's controllers come first
+    if hasattr(os, "sched_setaffinity"):
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    solvers: dict[tuple[FlockParams, int], CentralizedGap] = {}
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            flock, k, position_m, velocity_mps, reference, obstacles, inputs = request
+            answer: object = _evaluate(
+                flock, k, position_m, velocity_mps, reference, obstacles, inputs, solvers
+            )
+        except Exception as e:  # reported to the parent, which keeps flying
+            answer = f"{type(e).__name__}: {e}"
+        try:
+            conn.send(answer)
+        except (OSError, ValueError):
+            return
 
 
 def median_gap(gaps: Sequence[CostGap]) -> float:
@@ -158,4 +233,18 @@ def median_gap(gaps: Sequence[CostGap]) -> float:
     return float(np.median(values)) if values else math.nan
 
 
+def main(argv: list[str] | None = None) -> None:
+    """``python -m groundstation.runtime.gap FD``: serve the socket at file descriptor FD."""
+    args = sys.argv[1:] if argv is None else argv
+    conn = Connection(int(args[0]))
+    try:
+        _serve(conn)
+    finally:
+        conn.close()
+
+
 __all__ = ["TOPIC_COST_GAP", "GapMonitor", "cost_gap_payload", "median_gap"]
+
+
+if __name__ == "__main__":
+    main()

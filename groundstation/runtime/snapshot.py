@@ -8,6 +8,7 @@ through the same safety layer as a scripted mission.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -75,6 +76,14 @@ class StationSnapshot:
         fallbacks: Vehicles on a fallback input in the last step.
         missed_deadlines: Cycles so far that overran their period.
         events: The most recent interlock events (oldest first).
+        separation_bound_m: What the safety filter guaranteed between the executed
+            positions of the last DMPC step (inf: no filter, or no pair in range).
+        filter_changed: Vehicles whose safety filter changed ADMM's first input then.
+        filter_kept: Vehicles that flew their previous commitment then.
+        cost_gap: The latest sampled cost gap of DMPC's plans to centralized MPC,
+            J(DMPC)/J(centralized) − 1 (nan before the first).
+        guarantees: What holds for the mission's numbers, one short line each
+            (:meth:`~groundstation.control.guarantee.Guarantees.lines`).
     """
 
     t_s: float
@@ -97,6 +106,11 @@ class StationSnapshot:
     fallbacks: int
     missed_deadlines: int
     events: tuple[InterlockEvent, ...]
+    separation_bound_m: float = math.inf
+    filter_changed: int = 0
+    filter_kept: int = 0
+    cost_gap: float = math.nan
+    guarantees: tuple[str, ...] = ()
 
 
 class OperatorControls(Protocol):

@@ -46,6 +46,7 @@ from bridges.base import (
     WorldFrameBridge,
 )
 from groundstation.control.graph import edges as graph_edges
+from groundstation.control.guarantee import guarantees
 from groundstation.control.metrics import (
     min_obstacle_distance,
     min_pairwise_distance,
@@ -53,7 +54,14 @@ from groundstation.control.metrics import (
     tracking_error,
 )
 from groundstation.control.model import admm_adjustments
-from groundstation.control.types import ControlStats, FloatArray, Obstacle, Reference, StepRecord
+from groundstation.control.types import (
+    ControlStats,
+    FloatArray,
+    FlockState,
+    Obstacle,
+    Reference,
+    StepRecord,
+)
 from groundstation.errors import GroundStationError
 from groundstation.geodesy import GeodeticPoint
 from groundstation.missions import ACTIONS, Mission, ReferencePlan
@@ -62,6 +70,7 @@ from groundstation.runtime.compose import (
     obstacle_body_id,
     world_origin_from_anchor,
 )
+from groundstation.runtime.gap import TOPIC_COST_GAP, GapMonitor, cost_gap_payload
 from groundstation.runtime.logsink import LogSink
 from groundstation.runtime.shards import controller_processes
 from groundstation.runtime.snapshot import StationSnapshot, VehicleSnapshot
@@ -91,6 +100,9 @@ CLAMP_REPORT_EXCESS = 0.01
 TOPIC_INTERLOCKS = "/station/interlocks"
 TOPIC_CYCLE = "/station/cycle"
 TOPIC_MISSION = "/station/mission"
+TOPIC_GUARANTEES = "/station/guarantees"
+"""Once at the start: what holds for the mission's numbers (Lemma 1, Assumption 2, the
+safety filter and its range)."""
 TOPIC_PREFLIGHT = "/station/preflight"
 
 
@@ -418,15 +430,25 @@ class Station:
         self.world_origin: GeodeticPoint | None = None
         """The world origin every bridge was given (None until it is known)."""
         self._altitude_m = mission.takeoff_altitude_m
+        self.guarantees = guarantees(mission.flock, mission.admm)
+        """What holds for the mission's numbers (Lemma 1, Assumption 2, the filter)."""
+        self._gap: GapMonitor | None = None
+        self._last_gap = math.nan
 
     # ------------------------------------------------------------------ public
 
     def fly(self) -> FlightSummary:
         """Run the mission sequence; always ends with every airborne vehicle landing."""
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        flocks = any(step.action == "flock" for step in self.mission.sequence)
+        every = self.mission.settings.cost_gap_every
+        if flocks and every > 0:  # before pinning: its process runs on every CPU, niced
+            self._gap = GapMonitor(self.mission.flock, every)
+        if self._log is not None:
+            self._log.event(TOPIC_GUARANTEES, dataclasses.asdict(self.guarantees), 0.0)
         affinity = _pin_to_one_cpu() if self._pin_cpu else None
         try:
-            if any(step.action == "flock" for step in self.mission.sequence):
+            if flocks:
                 # Before connecting: controller processes start while the vehicles do,
                 # on the CPUs this process no longer uses if it is pinned.
                 free = sorted(affinity - os.sched_getaffinity(0)) if affinity else None
@@ -1290,6 +1312,37 @@ class Station:
         self._last_step = result
         for i in result.late:
             self._fly_last_plan(self._vehicles[i], poses[i], now)
+        self._offer_gap(states, reference, obstacles, result)
+
+    def _offer_gap(
+        self,
+        states: Mapping[int, FloatArray],
+        reference: Reference,
+        obstacles: Sequence[Obstacle],
+        result: FlockStepResult,
+    ) -> None:
+        """Hand this step to the cost-gap monitor (it samples one in ``cost_gap_every``,
+        never blocks) and log the gaps it has finished."""
+        if self._gap is None:
+            return
+        order = sorted(states)
+        plans = [result.results[i].nominal_mps2 if i in result.results else None for i in order]
+        if order and all(p is not None for p in plans):
+            m = self.mission.flock.dim
+            x = np.array([states[i] for i in order])
+            self._gap.offer(
+                self._cycle_k,
+                FlockState(x[:, :m], x[:, m:]),
+                reference,
+                obstacles,
+                np.stack([p for p in plans if p is not None]),
+            )
+        for g in self._gap.results():
+            self._last_gap = g.relative
+            if self._log is not None:
+                self._log.event(
+                    TOPIC_COST_GAP, cost_gap_payload(g), max(self._clock() - self._t0, 0.0)
+                )
 
     def _fly_last_plan(self, v: _Vehicle, pose: Pose, now: float) -> None:
         """A late worker's vehicle: the next input of its last plan, shifted (33).
@@ -1472,6 +1525,7 @@ class Station:
             if idx.size
             else ()
         )
+        changed, kept, relaxed = step.filter_counts if step else (0, 0, 0)
         stats = ControlStats(
             iterations=step.iterations if step else 0,
             residual=float(step.residual) if step else 0.0,
@@ -1480,6 +1534,10 @@ class Station:
             solver_ms=float(step.solver_ms) if step else 0.0,
             fallbacks=int(sum(step.fallback.values())) if step else 0,
             infeasible=int(step.infeasible) if step else 0,
+            filtered=changed + kept,
+            kept=kept,
+            relaxed=relaxed,
+            separation_bound_m=step.separation_bound_m if step else math.inf,
         )
         mask = np.array([bool(step and step.fallback.get(v.index, False)) for v in self._vehicles])
         record = StepRecord(
@@ -1503,6 +1561,12 @@ class Station:
                 "compute_ms": stats.compute_ms,
                 "late_workers": list(step.late) if step else [],
                 "errors": {str(k): v for k, v in (step.errors.items() if step else [])},
+                "separation_bound_m": (
+                    step.separation_bound_m
+                    if step and math.isfinite(step.separation_bound_m)
+                    else None
+                ),
+                "filter": {"changed": changed, "kept": kept, "relaxed": relaxed},
             },
             t,
         )
@@ -1580,6 +1644,11 @@ class Station:
             fallbacks=int(sum(step.fallback.values())) if step else 0,
             missed_deadlines=self._missed,
             events=tuple(self._recent),
+            separation_bound_m=step.separation_bound_m if step else math.inf,
+            filter_changed=step.filter_counts[0] if step else 0,
+            filter_kept=step.filter_counts[1] if step else 0,
+            cost_gap=self._last_gap,
+            guarantees=tuple(self.guarantees.lines()),
         )
 
     def _mission_event(self, text: str) -> None:
@@ -1659,6 +1728,8 @@ class Station:
         return tuple(out)
 
     def _shutdown(self) -> None:
+        if self._gap is not None:
+            self._gap.close()
         if self._dmpc is not None:
             self._dmpc.close()
         for v in self._vehicles:

@@ -24,10 +24,17 @@ from typing import Any, Final
 
 import numpy as np
 
+from groundstation.control.guarantee import Guarantees
 from groundstation.control.types import FloatArray, Obstacle, frozen_array
 from groundstation.log.mcap_log import FlightLog, iter_channel_messages, read_flight_log
+from groundstation.runtime.gap import TOPIC_COST_GAP
 from groundstation.runtime.snapshot import StationSnapshot, VehicleSnapshot
-from groundstation.runtime.station import TOPIC_INTERLOCKS, TOPIC_MISSION, TOPIC_VEHICLES
+from groundstation.runtime.station import (
+    TOPIC_GUARANTEES,
+    TOPIC_INTERLOCKS,
+    TOPIC_MISSION,
+    TOPIC_VEHICLES,
+)
 from groundstation.safety.monitors import Action, InterlockEvent
 
 SPEEDS: Final = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
@@ -188,6 +195,8 @@ class ReplaySource:
             operator's pause; other texts (operator commands) are notes.
         fence_polygon_m: (k, 2) geofence to draw, or None (logs do not record it).
         name: Shown as the mission name; default the log's ``scenario``.
+        cost_gaps: (run time, relative gap) of ``/controller/cost_gap`` in time order.
+        guarantees: What held for the flight's numbers (``/station/guarantees``).
     """
 
     def __init__(
@@ -199,8 +208,13 @@ class ReplaySource:
         mission_steps: Sequence[tuple[float, str]] = (),
         fence_polygon_m: FloatArray | None = None,
         name: str | None = None,
+        cost_gaps: Sequence[tuple[float, float]] = (),
+        guarantees: Guarantees | None = None,
     ) -> None:
         self.log = log
+        self._gaps = tuple(cost_gaps)
+        self._gap_t = [t for t, _ in self._gaps]
+        self._guarantee_lines = () if guarantees is None else tuple(guarantees.lines())
         self._frames = tuple(vehicle_frames)
         self._frame_t = [f.t_s for f in self._frames]
         self._events = tuple(interlocks)
@@ -234,7 +248,9 @@ class ReplaySource:
         frames: list[VehicleFrame] = []
         events: list[InterlockEvent] = []
         steps: list[tuple[float, str]] = []
-        topics = (TOPIC_VEHICLES, TOPIC_INTERLOCKS, TOPIC_MISSION)
+        gaps: list[tuple[float, float]] = []
+        promised: Guarantees | None = None
+        topics = (TOPIC_VEHICLES, TOPIC_INTERLOCKS, TOPIC_MISSION, TOPIC_COST_GAP, TOPIC_GUARANTEES)
         for message in iter_channel_messages(path, topics):
             t_s = (message.log_time_ns - start_ns) * 1e-9
             payload = message.payload
@@ -245,6 +261,11 @@ class ReplaySource:
                 frames.append(VehicleFrame(float(payload.get("t", t_s)), vehicles))
             elif message.topic == TOPIC_INTERLOCKS:
                 events.append(interlock_from_payload(t_s, payload))
+            elif message.topic == TOPIC_COST_GAP:
+                relative = payload.get("relative")
+                gaps.append((t_s, math.nan if relative is None else float(relative)))
+            elif message.topic == TOPIC_GUARANTEES:
+                promised = _guarantees_from_payload(payload)
             else:
                 steps.append((t_s, str(payload.get("text", ""))))
         return cls(
@@ -253,6 +274,8 @@ class ReplaySource:
             interlocks=events,
             mission_steps=steps,
             fence_polygon_m=fence_polygon_m,
+            cost_gaps=sorted(gaps),
+            guarantees=promised,
         )
 
     # ------------------------------------------------------------------ time
@@ -379,6 +402,10 @@ class ReplaySource:
                 paused = text == "pause"
         return "paused" if paused else phase
 
+    def _gap_at(self, t_s: float) -> float:
+        g = bisect.bisect_right(self._gap_t, t_s + 1e-9)
+        return self._gaps[g - 1][1] if g else math.nan
+
     def notes(self, t_s: float) -> list[tuple[float, str]]:
         """(run time, text) of the station's mission messages up to ``t_s`` (last 50)."""
         j = bisect.bisect_right(self._step_t, t_s + 1e-9)
@@ -426,9 +453,22 @@ class ReplaySource:
             fallbacks=int(log.fallbacks[i]),
             missed_deadlines=int(self._missed[i]),
             events=self._events[max(e - EVENTS_SHOWN, 0) : e],
+            separation_bound_m=float(log.separation_bound_m[i]),
+            filter_changed=int(log.filter_changed[i]),
+            filter_kept=int(log.filter_kept[i]),
+            cost_gap=self._gap_at(float(log.t_s[i])),
+            guarantees=self._guarantee_lines,
         )
         self._cache = (i, j, e, s, snapshot)
         return snapshot
+
+
+def _guarantees_from_payload(payload: Mapping[str, Any]) -> Guarantees | None:
+    """The guarantees a station logged, or None if the record is not one (old or odd)."""
+    try:
+        return Guarantees(**{name: payload[name] for name in Guarantees.__dataclass_fields__})
+    except (KeyError, TypeError):
+        return None
 
 
 __all__ = [

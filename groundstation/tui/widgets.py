@@ -102,13 +102,20 @@ def stats_lines(snapshot: StationSnapshot) -> list[str]:
     sep = snapshot.min_separation_m
     sep_text = "-" if not math.isfinite(sep) else f"{sep:.2f}"
     warn = " LOW" if math.isfinite(sep) and sep < snapshot.r_sep_m else ""
-    return [
+    bound = snapshot.separation_bound_m
+    lines = [
         f"ADMM it {snapshot.iterations:>3}  res {_num(snapshot.residual, '{:.3g}')}",
         f"step {_num(snapshot.compute_ms, '{:.0f}')}/{period:.0f} ms [{gauge}]",
         f"fallbacks {snapshot.fallbacks}  missed {snapshot.missed_deadlines}",
         f"min sep {sep_text} m (r_n {snapshot.r_sep_m:g}){warn}",
         f"track e {_num(snapshot.tracking_error_m)}",
     ]
+    if math.isfinite(bound):
+        lines.append(f"held >= {bound:.2f} m by construction"[:30])
+        lines.append(f"filter chg {snapshot.filter_changed} kept {snapshot.filter_kept}"[:30])
+    if math.isfinite(snapshot.cost_gap):
+        lines.append(f"gap to central {100.0 * snapshot.cost_gap:+.1f} %"[:30])
+    return lines + list(snapshot.guarantees)
 
 
 class FlockMap(Widget):

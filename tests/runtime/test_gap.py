@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from groundstation.control.dmpc import DmpcController
 from groundstation.runtime.gap import GapMonitor, median_gap
@@ -51,5 +52,28 @@ def test_a_sample_that_fails_is_reported_not_raised() -> None:
                 break
         assert not got
         assert monitor.errors and "ModelError" in monitor.errors[0]
+    finally:
+        monitor.close()
+
+
+def test_a_process_that_cannot_start_ends_the_sampling_not_the_caller(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import subprocess
+
+    sc = load_builtin("paper")
+    plans = np.zeros((sc.initial_state.n, sc.flock.horizon, sc.flock.dim))
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise ValueError("bad value(s) in fds_to_keep")  # as a spawn under some consoles
+
+    monkeypatch.setattr(subprocess, "Popen", refuse)
+    monitor = GapMonitor(sc.flock, every=1)
+    try:
+        assert not monitor.offer(0, sc.initial_state, sc.reference, sc.obstacles, plans)
+        assert monitor.errors == [
+            "cannot start the gap process: ValueError: bad value(s) in fds_to_keep"
+        ]
+        assert monitor.results() == []
     finally:
         monitor.close()

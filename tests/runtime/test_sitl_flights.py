@@ -3,14 +3,17 @@ as a separate process over UDP, as an operator would test before a flight."""
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from groundstation.log.mcap_log import read_flight_log
-from groundstation.runtime.station import FlightSummary
+from groundstation.log.mcap_log import iter_channel_messages, read_flight_log
+from groundstation.runtime.gap import TOPIC_COST_GAP
+from groundstation.runtime.station import TOPIC_GUARANTEES, FlightSummary
+from groundstation.tui.replay import ReplaySource
 from tests.runtime.conftest import fly, make_mission, mission_data, sitl
 
 pytestmark = pytest.mark.slow
@@ -48,6 +51,28 @@ def test_four_signed_vehicles_take_off_flock_past_the_obstacle_and_land(tmp_path
     assert log.k.size > flocking  # takeoff and landing are in the log too
     final_x = np.nanmean(log.position_m[-1, :, 0])
     assert final_x > mission.obstacles[0].position_m[0] + 1.0  # the flock went past it
+    _check_guarantees(tmp_path / "flight.mcap", mission.flock.r_sep_m)
+
+
+def _check_guarantees(path: Path, r_sep_m: float) -> None:
+    """What the operator is shown of the control core: the separation the safety filter
+    guarantees each step, what holds for the mission's numbers, and the cost gap to a
+    centralized solve sampled in the background."""
+    log = read_flight_log(path)
+    bounds = log.separation_bound_m[log.iterations >= 1]
+    assert np.isfinite(bounds).mean() > 0.9 and np.nanmin(bounds) >= r_sep_m - 1e-6
+    topics = (TOPIC_GUARANTEES, TOPIC_COST_GAP)
+    messages = list(iter_channel_messages(path, topics))
+    promised = [m.payload for m in messages if m.topic == TOPIC_GUARANTEES]
+    assert len(promised) == 1 and promised[0]["safety_filter"] is True
+    assert promised[0]["assumption2_holds"] is True  # sitl-4 is designed for it
+    gaps = [m.payload for m in messages if m.topic == TOPIC_COST_GAP]
+    assert len(gaps) >= 3 and all(g["centralized_cost"] is not None for g in gaps)
+    last = ReplaySource.from_path(path).snapshot_at(
+        float(log.t_s[np.flatnonzero(log.iterations)[-1]])
+    )
+    assert math.isfinite(last.separation_bound_m) and math.isfinite(last.cost_gap)
+    assert any(line.startswith("Lemma 1") for line in last.guarantees)
 
 
 def test_ten_vehicles_take_off_flock_past_the_obstacle_and_land(tmp_path: Path) -> None:

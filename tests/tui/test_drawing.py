@@ -152,3 +152,34 @@ def test_series_plot_draws_the_threshold_and_marks_samples_below_it() -> None:
     low_row = next(r for r, line in enumerate(body) if LOW_POINT in line)
     assert low_row > plot.threshold_row  # below the line on screen
     assert plot.y_min == 0.0 and plot.y_max >= 6.0
+
+
+def test_the_controller_figures_show_what_holds_by_construction_and_the_gap() -> None:
+    import dataclasses
+
+    from groundstation.control.guarantee import guarantees
+    from groundstation.tui.widgets import stats_lines
+    from sim.scenario import load_builtin
+    from tests.tui.fakes import FakeStation
+
+    station = FakeStation()
+    base = station.snapshot()
+    assert base is not None
+    plain = stats_lines(base)
+    assert not any("construction" in line for line in plain)  # nothing promised, none shown
+    paper = load_builtin("paper")
+    snapshot = dataclasses.replace(
+        base,
+        separation_bound_m=1.5004,
+        filter_changed=3,
+        filter_kept=1,
+        cost_gap=0.034,
+        guarantees=tuple(guarantees(paper.flock, paper.admm).lines()),
+    )
+    lines = stats_lines(snapshot)
+    assert all(len(line) <= 30 for line in lines)
+    assert "held >= 1.50 m by construction" in lines
+    assert "filter chg 3 kept 1" in lines
+    assert "gap to central +3.4 %" in lines
+    assert any(line.startswith("Lemma 1 fails") for line in lines)
+    assert any(line.startswith("Assump. 2 fails") for line in lines)
