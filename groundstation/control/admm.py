@@ -22,7 +22,6 @@ nothing more.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections import OrderedDict, defaultdict
 from collections.abc import Collection, Mapping, Sequence
@@ -582,16 +581,15 @@ class LocalController:
                 nominal,
                 nominal_mps2=nominal,
             )
-        return dataclasses.replace(self._filtered(plan, fallback), nominal_mps2=nominal)
+        return self._filtered(nominal, fallback)
 
     def _filtered(self, nominal: FloatArray, fallback: bool) -> LocalResult:
         """Commit to the plan nearest ``nominal`` that keeps every half (or keep the last)."""
         assert self._filter is not None
         own = self._own_commitment
-        missing = [j for j in self._in_range if j not in self._commitments]
-        if missing:
+        if not self._commitments.keys() >= set(self._in_range):
             # No fresh plan of a vehicle in range: commit to nothing new.
-            return self._keep(own, fallback)
+            return self._keep(own, fallback, nominal)
         others = sorted(self._commitments)
         m = self._flock.dim
         others_m = (
@@ -604,10 +602,10 @@ class LocalController:
         )
         self._solver_ms += result.solve_ms
         if result.fallback:
-            return self._keep(own, fallback, relaxed=result.relaxed)
+            return self._keep(own, fallback, nominal, relaxed=result.relaxed)
         self._commit(result.plan)
         return LocalResult(
-            frozen_array(result.plan.inputs[0]),
+            result.plan.inputs[0],
             fallback,
             self._infeasible,
             self._solver_ms,
@@ -615,12 +613,18 @@ class LocalController:
             result.plan.inputs,
             filtered=result.changed,
             relaxed=result.relaxed,
-            half_slack_m=tuple(
-                (j, float(s)) for j, s in zip(others, result.half_slack_m, strict=True)
-            ),
+            half_slack_m=tuple(zip(others, result.half_slack_m.tolist(), strict=True)),
+            nominal_mps2=nominal,
         )
 
-    def _keep(self, own: CommittedPlan, fallback: bool, *, relaxed: bool = False) -> LocalResult:
+    def _keep(
+        self,
+        own: CommittedPlan,
+        fallback: bool,
+        nominal: FloatArray | None = None,
+        *,
+        relaxed: bool = False,
+    ) -> LocalResult:
         """Fly the commitment ``own`` (seen from this step): nothing new is committed."""
         self._commit(own)
         m = self._flock.dim
@@ -641,6 +645,7 @@ class LocalController:
             kept=True,
             relaxed=relaxed,
             half_slack_m=slack,
+            nominal_mps2=nominal,
         )
 
     def skip_step(self, k: int, state: FloatArray) -> LocalResult:

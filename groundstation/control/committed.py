@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -338,8 +338,10 @@ class SafetyFilter:
                 np.asarray(obstacle_radius_m, dtype=float) + ROW_MARGIN_M,
             ]
         )
-        eta = _unit(mine[None] - points, fallback=warm_q[None] - points)  # (G, H, m)
-        if obstacle_position_m.shape[0]:
+        eta = _unit(mine[None] - points, fallback=lambda: warm_q[None] - points)  # (G, H, m)
+        if obstacle_position_m.shape[0] and np.any(
+            obstacle_position_m[:, -1] != obstacle_position_m[:, 0]
+        ):
             eta[n_mates:, -1] = _beside_ray(
                 mine[-1], obstacle_position_m, eta[n_mates:, -1], self._flock.sample_time_s
             )
@@ -356,7 +358,8 @@ class SafetyFilter:
         # tolerance), the hard row asks 1 mm less than it achieves, a soft row the rest.
         short = clear[g_idx, t_idx] < -_PLAN_TOLERANCE_M
         r_hard = np.where(short, achieved[g_idx, t_idx] - 1e-3, r_k) if short.any() else r_k
-        kind = (RowKind.SEPARATION + (g_idx >= n_mates)).astype(np.int8)
+        kind = np.full(g_idx.size, RowKind.SEPARATION, dtype=np.int8)
+        kind[g_idx >= n_mates] = RowKind.OBSTACLE
         if short.any():
             c = np.vstack([poly_rows, rows, rows[short]])
             c_upper = np.concatenate([upper, const - r_hard, (const - r_k)[short]])
@@ -482,7 +485,7 @@ def half_slack(
         return np.zeros(0)
     mine = own.positions_m[0]
     mids = 0.5 * (mine + others_m[:, 0])
-    eta = _unit(mine[None] - others_m[:, 0], fallback=first_position_m[None] - mids)
+    eta = _unit(mine[None] - others_m[:, 0], fallback=lambda: first_position_m[None] - mids)
     return np.einsum("jm,jm->j", eta, first_position_m[None] - mids) - 0.5 * r_sep_m
 
 
@@ -508,13 +511,13 @@ def separation_bound(
     return bound
 
 
-def _unit(diff: np.ndarray, *, fallback: np.ndarray) -> np.ndarray:
-    """Unit vectors of ``diff`` along the last axis; (near) zero ones from ``fallback``,
-    else the x axis."""
+def _unit(diff: np.ndarray, *, fallback: Callable[[], np.ndarray]) -> np.ndarray:
+    """Unit vectors of ``diff`` along the last axis; (near) zero ones from ``fallback()``
+    (computed only then), else the x axis."""
     norm = np.sqrt(np.einsum("...m,...m->...", diff, diff))[..., None]
     if norm.min(initial=np.inf) > 1e-9:
         return diff / norm
-    fb = np.broadcast_to(fallback, diff.shape)
+    fb = np.broadcast_to(fallback(), diff.shape)
     fb_norm = np.linalg.norm(fb, axis=-1, keepdims=True)
     axis = np.zeros(diff.shape)
     axis[..., 0] = 1.0

@@ -501,6 +501,7 @@ class QpWorkspace:
         self._shape: tuple[int, int, int] | None = None
         self._previous: np.ndarray | None = None
         self._working: np.ndarray | None = None
+        self._near: np.ndarray | None = None  # rows near their bound at the last solution
         self._rows_of: object | None = None
         self._checked: list[object] = [None] * 4  # H, A_eq, b_eq, c_upper checked last
 
@@ -591,6 +592,9 @@ class QpWorkspace:
         else:
             working = np.zeros(ni, dtype=bool)
         if active is not None and active.size and self._rows_of is not qp.c:
+            near = self._near
+            if near is not None and near.size <= working.size:
+                working[: near.size] |= near  # rows of the same index near their bound
             working[active] = True
             if isinstance(self._solver, _DaqpRestricted):
                 self._solver.seed(qp.c, qp.soft, active)
@@ -629,6 +633,7 @@ class QpWorkspace:
         else:
             self._previous = u
             self._working = working
+            self._near = slack > -self._keep_slack
             hard = slack[~soft_rows] if soft_rows is not None else slack
             violation = float(hard.max()) if hard.size else 0.0
         return QpSolution(
