@@ -412,7 +412,8 @@ def flight_table(summary: FlightSummary) -> Table:
 def _cmd_sitl(args: argparse.Namespace) -> int:
     from sim.sitl import main as sitl_main
 
-    return int(sitl_main(list(args.sitl_args)))
+    rest = list(args.sitl_args)
+    return int(sitl_main(rest[1:] if rest[:1] == ["--"] else rest))
 
 
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
@@ -576,7 +577,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", type=Path, default=None, help="write the flight as an MCAP file")
     p.set_defaults(func=_cmd_run)
 
-    p = sub.add_parser("sitl", help="simulated MAVLink vehicles (see 'sitl -- --help')")
+    p = sub.add_parser(
+        "sitl",
+        help="simulated MAVLink vehicles: sitl --vehicles N [--base-port P] (see 'sitl --help')",
+        add_help=False,
+    )
     p.add_argument("sitl_args", nargs=argparse.REMAINDER)
     p.set_defaults(func=_cmd_sitl)
 
@@ -645,7 +650,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    given = list(sys.argv[1:] if argv is None else argv)
+    if given[:1] == ["sitl"]:
+        # Every option after "sitl" is the simulator's own (argparse's REMAINDER does not
+        # pass options through): ``groundstation sitl --vehicles 4 --base-port 14560``.
+        given = ["sitl", "--", *given[1:]]
+    args = parser.parse_args(given)
     try:
         return int(args.func(args))
     except GroundStationError as e:

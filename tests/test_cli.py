@@ -174,3 +174,32 @@ def test_a_flight_whose_vehicles_did_not_obey_is_not_completed(
     console = Console(record=True, width=300)
     console.print(flight_table(summary))
     assert title in " ".join(console.export_text().split())
+
+
+def test_sitl_takes_the_simulators_options_as_the_readme_shows() -> None:
+    import subprocess
+    import sys
+
+    from groundstation.runtime.sitl import free_udp_ports
+
+    base = free_udp_ports(2)
+    cmd = [sys.executable, "-m", "groundstation", "sitl", "--vehicles", "2", "--base-port"]
+    proc = subprocess.Popen([*cmd, str(base)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        lines = [proc.stdout.readline().strip() for _ in range(3)]  # bounded: three lines
+    finally:
+        proc.kill()
+        proc.wait(10.0)
+    assert lines == [
+        f"vehicle 1 udp:127.0.0.1:{base}",
+        f"vehicle 2 udp:127.0.0.1:{base + 1}",
+        "ready",
+    ]
+    helped = subprocess.run(
+        [sys.executable, "-m", "groundstation", "sitl", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert helped.returncode == 0 and "--vehicles" in helped.stdout
