@@ -141,6 +141,7 @@ class LdpFactor:
         self.nv, self.block, self.blocks = nv, b, nb
         self._linv = linv  # L⁻¹ per block
         self._linv_t = np.ascontiguousarray(linv.transpose(0, 2, 1))  # L⁻ᵀ per block
+        self._block_rows: tuple[np.ndarray, np.ndarray] | None = None
 
     def rows(self, c: np.ndarray) -> np.ndarray:
         """(k, nv) rows ``c`` in v: c L⁻ᵀ."""
@@ -153,6 +154,15 @@ class LdpFactor:
         return np.einsum("jab,jb->ja", self._linv, g.reshape(self.blocks, self.block)).reshape(
             self.nv
         )
+
+    def block_rows(self, block: np.ndarray) -> np.ndarray:
+        """(blocks, r, b) ``block`` (r, b) in v on each diagonal block j: block L_j⁻ᵀ
+        (kept for the last block given: a problem's polygon rows, the same every step)."""
+        cached = self._block_rows
+        if cached is None or cached[0] is not block:
+            cached = (block, np.matmul(block[None], self._linv_t))
+            self._block_rows = cached
+        return cached[1]
 
     def block_inverse_t(self, j: int) -> np.ndarray:
         """(b, b) L_j⁻ᵀ of diagonal block j."""
@@ -174,9 +184,10 @@ def _rows_in_v(factor: LdpFactor, c: FloatArray | BlockRows, rows: np.ndarray) -
     in_block = rows < c.members * r
     member, row = np.divmod(rows[in_block], r)
     at = np.flatnonzero(in_block)
-    for a in np.unique(member).tolist():
-        mine = member == a
-        out[at[mine], a * nu : (a + 1) * nu] = c.block[row[mine]] @ factor.block_inverse_t(a)
+    if at.size:
+        # The polygon block is the same every step: its rows in v, per member, are kept.
+        block_v = factor.block_rows(c.block)  # (members, r, nu)
+        out[at[:, None], member[:, None] * nu + np.arange(nu)] = block_v[member, row]
     if not in_block.all():
         out[~in_block] = factor.rows(c.dense[rows[~in_block] - c.members * r])
     return out
