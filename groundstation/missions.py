@@ -9,7 +9,8 @@ a fence that does not contain the start positions is a
     [mission]        name (str), pose_source ("mavlink"), setpoint_rate_hz (>= 10),
                      connect_timeout_s, ready_timeout_s, command_timeout_s,
                      altitude_gain (1/s, vertical hold), controller_processes
-                     (0: one per CPU), cost_gap_every (cycles; 0: off)
+                     (0: one per CPU), cost_gap_every (cycles; 0: off),
+                     uncontrolled_margin_m (added to r_n around vehicles not steered)
     [flock]          FlockParams by name (dim must be 2: the flock flies in the
                      horizontal plane at the takeoff altitude); sample_time_s is the
                      control period
@@ -150,6 +151,12 @@ class MissionSettings:
         cost_gap_every: While flocking, every this many control cycles, solve
             centralized MPC for the same step in a background process and report the
             cost gap of DMPC's plans to it (:mod:`groundstation.runtime.gap`); 0: off.
+        uncontrolled_margin_m: Vehicles the station does not steer (lost, braking,
+            landing, out of GUIDED) are obstacles of radius r_n plus this. The others
+            keep clear of an obstacle alone, and a real vehicle's velocity loop carries
+            it a little inside a constraint the controller holds exactly: 4 cm measured
+            on ArduCopter 4.7 SITL sliding along a hovering lost vehicle
+            (docs/autopilots.md).
     """
 
     name: str = "mission"
@@ -162,6 +169,7 @@ class MissionSettings:
     takeoff_tolerance_m: float = 0.15
     controller_processes: int = 0
     cost_gap_every: int = 10
+    uncontrolled_margin_m: float = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -480,6 +488,7 @@ _SETTINGS_RULES = {
     "takeoff_tolerance_m": (lambda v: v > 0.0, "must be > 0"),
     "controller_processes": (lambda v: 0 <= v <= 64, "must be in [0, 64] (0: one per CPU)"),
     "cost_gap_every": (lambda v: v >= 0, "must be >= 0 (0: off)"),
+    "uncontrolled_margin_m": (lambda v: 0.0 <= v <= 10.0, "must be in [0, 10] m"),
 }
 
 

@@ -1248,6 +1248,10 @@ class Station:
             self._hold_overridden(views)
             return
         pose_timeout = self.mission.interlocks.pose_timeout_s
+        # A vehicle the station does not steer is an obstacle the others keep clear of on
+        # their own, the whole r_n: a margin covers the few centimetres their velocity
+        # loops carry them inside a constraint the controller holds exactly.
+        r_uncontrolled = flock.r_sep_m + self.mission.settings.uncontrolled_margin_m
         states: dict[int, FloatArray] = {}
         obstacles = list(mission_obstacles)
         poses: dict[int, Pose] = {}
@@ -1276,13 +1280,13 @@ class Station:
                 # Out of the station's control but measured: where it is, moving as it
                 # moves (its autopilot or its pilot flies it, not the station's stop).
                 obstacles.append(
-                    Obstacle(pose.position_enu_m[:2], pose.velocity_enu_mps[:2], flock.r_sep_m)
+                    Obstacle(pose.position_enu_m[:2], pose.velocity_enu_mps[:2], r_uncontrolled)
                 )
             elif self._airborne(v) and v.last_pose is not None:
                 # Not under flock control but in the air: an obstacle for the others.
                 # Braking or lost: it ends (and is held) at its stopping point.
                 here = v.stop.end_m if v.stop is not None else self._stopping_point(v.last_pose)
-                obstacles.append(Obstacle(here, np.zeros(2), flock.r_sep_m))
+                obstacles.append(Obstacle(here, np.zeros(2), r_uncontrolled))
         self._hold_overridden(views)
         if not states:
             return

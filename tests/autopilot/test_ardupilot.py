@@ -40,12 +40,6 @@ from tests.autopilot.conftest import (
 pytestmark = pytest.mark.autopilot
 
 FS_GCS_TIMEOUT_S = 5.0  # ArduCopter's default GCS failsafe delay
-OBSTACLE_TRACKING_MARGIN_M = 0.1
-"""How far inside r_n − α a real ArduCopter was measured to come while it alone slid
-along the edge of a still obstacle (a lost vehicle hovering): 2.86 m against 2.90 m,
-its velocity loop's lag under a constraint the controller holds exactly
-(docs/autopilots.md). Pairs of the flock, which keep their distance together, are held
-to r_n − α itself."""
 GCS_HEARTBEAT_PERIOD_S = 1.0  # the failsafe counts from the station's last heartbeat
 
 
@@ -177,18 +171,11 @@ def _check_the_others_flew_on(fleet: Fleet, flight: Any, victim: str) -> None:
         assert status[victim] != "flocking", status  # ... and not the lost one
     separations = flight.flock_separations_m()
     assert separations.min() >= floor, (separations.min(), floor)
-    # as the autopilots reported themselves: the flock among itself ...
+    # As the autopilots reported themselves: every pair, the lost vehicle's too (the
+    # station keeps r_n + mission.uncontrolled_margin_m around a vehicle it does not steer).
     reported = fleet.reported(start, end)
-    for i, a in enumerate(others):
-        for b in others[i + 1 :]:
-            d = reported.pair_distances_m(a, b)
-            assert d.min() >= floor, f"{a} and {b} {d.min():.2f} m apart (floor {floor:.2f})"
-    # ... and each of them from the lost vehicle, an obstacle it alone keeps clear of
-    for a in others:
-        d = reported.pair_distances_m(a, victim)
-        assert d.min() >= floor - OBSTACLE_TRACKING_MARGIN_M, (
-            f"{a} came {d.min():.2f} m from the lost {victim} (floor {floor:.2f})"
-        )
+    distance, a, b, at = reported.closest()
+    assert distance >= floor, f"{a} and {b} {distance:.2f} m apart at t = {at:.1f} s"
     assert not not_landed_and_disarmed(fleet.state())
 
 
