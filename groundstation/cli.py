@@ -277,7 +277,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from groundstation.log.mcap_log import run_metadata
     from groundstation.missions import resolve_mission
-    from groundstation.runtime.autopilot_sitl import AutopilotSitlProcess, start_sitl
+    from groundstation.runtime.autopilot_sitl import (
+        AutopilotSitlProcess,
+        sitl_mission,
+        start_sitl,
+    )
     from groundstation.runtime.compose import make_bridges, make_pose_source
     from groundstation.runtime.logsink import LogSink
     from groundstation.runtime.sitl import start_obstacle_with_flock
@@ -304,6 +308,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             out.print(f"starting {len(mission.vehicles)} real {args.sitl} SITL instances")
         if args.sitl is not None:
             sitl = start_sitl(mission, args.sitl, extra_args=args.sitl_arg or ())
+        if isinstance(sitl, AutopilotSitlProcess):
+            mission = sitl_mission(mission, sitl.autopilot)  # where its relays listen
         if isinstance(sitl, AutopilotSitlProcess):
             for vid, (sysid, address, home, workdir) in sitl.vehicles.items():
                 out.print(

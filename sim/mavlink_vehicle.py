@@ -326,6 +326,7 @@ ARDUCOPTER_PARAMETERS: tuple[tuple[str, float, int], ...] = (
     ("FS_GCS_TIMEOUT", 5.0, _REAL32),
     ("FS_OPTIONS", 16.0, _INT32),
     ("GUID_TIMEOUT", GUID_TIMEOUT_S, _REAL32),
+    ("GUID_OPTIONS", 0.0, _INT32),
     ("DISARM_DELAY", AUTO_DISARM_DELAY_S, _INT8),
     ("FENCE_ENABLE", 0.0, _INT8),
     ("FENCE_TYPE", 7.0, _INT8),
@@ -347,7 +348,9 @@ ARDUCOPTER_PARAMETERS: tuple[tuple[str, float, int], ...] = (
 ArduCopter 4.7.0-dev SITL's defaults (with copter.parm) as read from the real SITL
 (docs/autopilots.md). GUID_TIMEOUT (s) and DISARM_DELAY (s) take effect when set;
 WPNAV_SPEED and WPNAV_ACCEL start at the vehicle's own ``max_speed_mps`` and
-``max_accel_mps2`` (its physics); MAV_SYSID is read-only; the rest are informational."""
+``max_accel_mps2`` (its physics); MAV_SYSID is read-only; the rest are informational
+(GUID_OPTIONS among them: the simulated vehicle has no position catch-up in GUIDED, as a
+real one with its bit 4 set)."""
 
 PX4_PARAMETERS: tuple[tuple[str, float, int], ...] = (
     ("MAV_SYS_ID", 1.0, _INT32),
@@ -443,6 +446,9 @@ class VehicleConfig:
         autopilot: The personality: ``"ardupilot"`` (ArduCopter) or ``"px4"`` (PX4's
             modes, estimator report, takeoff, OFFBOARD rules and failsafes; see
             :class:`SimVehicle`).
+        parameters: (name, value) set at boot over the personality's defaults (as an
+            operator configures a vehicle before a mission); a name it does not answer
+            is refused.
         altitude_error_m: How far the estimator's altitude reads above the truth (m):
             LOCAL_POSITION_NED's z and the home set from it are off by this, as a real
             barometer-based estimate drifts (PX4 SITL measured its home 0.75 m below to
@@ -465,6 +471,7 @@ class VehicleConfig:
     origin_alt_m: float = DEFAULT_ORIGIN_ALT_M
     autopilot: str = "ardupilot"
     altitude_error_m: float = 0.0
+    parameters: tuple[tuple[str, float], ...] = ()
     ekf_origin: GeodeticPoint | None = None
 
     def __post_init__(self) -> None:
@@ -508,6 +515,16 @@ class VehicleConfig:
             raise ConfigError(
                 ARGUMENTS_SOURCE, "vehicle.autopilot", f"must be one of {', '.join(AUTOPILOTS)}"
             )
+        known = {name for name, _, _ in PARAMETER_TABLES[self.autopilot]}
+        for name, number in self.parameters:
+            if name not in known or not _finite(number):
+                raise ConfigError(
+                    ARGUMENTS_SOURCE,
+                    f"vehicle.parameters.{name}",
+                    f"a simulated {self.autopilot} has no such parameter"
+                    if name not in known
+                    else "must be finite",
+                )
         if (
             isinstance(self.altitude_error_m, bool)
             or not isinstance(self.altitude_error_m, int | float)
@@ -774,6 +791,7 @@ class SimVehicle:
         if self._param_autopilot == "ardupilot":
             self._params["WPNAV_SPEED"] = config.max_speed_mps * 100.0
             self._params["WPNAV_ACCEL"] = config.max_accel_mps2 * 100.0
+        self._params.update(config.parameters)
         self._intervals_s: dict[int, float | None] = {}
         self._next_due_s: dict[int, float] = {}
         for msg_id in DEFAULT_STREAM_RATES_HZ:

@@ -111,6 +111,25 @@ def parse_place(text: str, key: str) -> GeodeticPoint:
         raise ConfigError(ARGUMENTS_SOURCE, key, f"expected 'lat,lon,alt', got {text!r}") from e
 
 
+def parse_parameters(items: Sequence[str]) -> tuple[tuple[str, float], ...]:
+    """``NAME=VALUE`` items of ``--param`` as (name, value) pairs, in order.
+
+    Raises:
+        ConfigError: An item that is not ``NAME=number`` (key ``param``).
+    """
+    out: list[tuple[str, float]] = []
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not sep or not name or not math.isfinite(number):
+            raise ConfigError(ARGUMENTS_SOURCE, "param", f"expected NAME=VALUE, got {item!r}")
+        out.append((name, number))
+    return tuple(out)
+
+
 def parse_ekf_origins(items: Sequence[str]) -> dict[int, GeodeticPoint]:
     """Parse ``--ekf-origin SYSID:LAT,LON,ALT`` options into sysid -> origin.
 
@@ -200,6 +219,13 @@ def build_parser() -> argparse.ArgumentParser:
         "by default each sets its own where it stands when its estimator is ready",
     )
     parser.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a parameter every vehicle has at boot instead of its default (repeatable)",
+    )
+    parser.add_argument(
         "--autopilot",
         default="ardupilot",
         help="personality: ardupilot or px4, once for all vehicles or comma-separated per vehicle",
@@ -282,6 +308,7 @@ def build_fleet(args: argparse.Namespace) -> SimFleet:
             origin_lon_deg=origin.longitude_deg,
             origin_alt_m=origin.altitude_amsl_m,
             ekf_origin=ekf_origins.get(args.first_sysid + i),
+            parameters=parse_parameters(args.param),
         )
         for i, (north, east) in enumerate(positions)
     ]

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import errno
 import fcntl
 import json
@@ -257,8 +258,28 @@ def world_origin(mission: Mission) -> GeodeticPoint:
     return DEFAULT_WORLD_ORIGIN if origin is None else origin
 
 
+_SIMULATED_ADDRESS = re.compile(r"^udpout:(?:127\.0\.0\.1|localhost):(\d+)$")
+
+
+def sitl_mission(mission: Mission, autopilot: Autopilot) -> Mission:
+    """``mission`` with the project simulator's addresses (``udpout:127.0.0.1:PORT``, as in
+    ``examples/sitl-4.toml``) in the form a local SITL instance serves on the same port:
+    ArduCopter ``tcp:127.0.0.1:PORT``, PX4 ``udpin:0.0.0.0:PORT``. Other addresses are
+    kept (and checked by :func:`fleet_plan`). So every example mission for simulated
+    vehicles also flies on real SITL, with the station connecting where the relays are.
+    """
+    form = "tcp:127.0.0.1:{}" if autopilot == "ardupilot" else "udpin:0.0.0.0:{}"
+    vehicles = []
+    for v in mission.vehicles:
+        m = _SIMULATED_ADDRESS.match(v.address) if v.bridge == "mavlink" else None
+        vehicles.append(v if m is None else dataclasses.replace(v, address=form.format(m[1])))
+    return dataclasses.replace(mission, vehicles=tuple(vehicles))
+
+
 def fleet_plan(mission: Mission, autopilot: Autopilot) -> tuple[InstancePlan, ...]:
     """The instances that stand in for ``mission``'s vehicles (pure; nothing starts).
+
+    The project simulator's addresses are taken in their SITL form (:func:`sitl_mission`).
 
     Raises:
         ConfigError: A vehicle that is not a MAVLink ``autopilot`` vehicle, or whose
@@ -272,6 +293,7 @@ def fleet_plan(mission: Mission, autopilot: Autopilot) -> tuple[InstancePlan, ..
         if autopilot == "ardupilot"
         else (_PX4_ADDRESS, "udpin:0.0.0.0:PORT")
     )
+    mission = sitl_mission(mission, autopilot)
     origin = world_origin(mission)
     plans: list[InstancePlan] = []
     ports: dict[int, str] = {}
@@ -2011,6 +2033,7 @@ class AutopilotSitlProcess(SimProcess):
     ) -> None:
         fleet_plan(mission, autopilot)  # refuse a mission before starting anything
         find_autopilot(autopilot)
+        self.autopilot: Autopilot = autopilot
         builtin = re.fullmatch(r"<builtin:(.+)>", mission.source)
         argv = [
             *prefix,

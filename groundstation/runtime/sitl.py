@@ -289,6 +289,8 @@ class SitlProcess(SimProcess):
             ),
             "--autopilot",
             ",".join(v.autopilot for v in mission.vehicles),  # each its own personality
+            # configured as the mission requires, as an operator configures real ones
+            *(f"--param={k}={v:.9g}" for k, v in _required(mission).items()),
             *extra_args,
         ]
         # A mission that installs its key meets vehicles without one, as out of the box.
@@ -380,6 +382,18 @@ def start_obstacle_with_flock(
             rig.command("obstacle-go")
 
     threading.Thread(target=go, name="obstacle-go", daemon=True).start()
+
+
+def _required(mission: Mission) -> dict[str, float]:
+    """The parameter values the mission's ``[parameters.<autopilot>]`` require, for the
+    autopilot its simulated MAVLink vehicles are (the first one's; one kind a fleet)."""
+    from groundstation.runtime.autopilot_sitl import mission_parameters
+
+    kinds = {v.autopilot for v in mission.vehicles if v.bridge == "mavlink"}
+    if len(kinds) != 1:
+        return {}
+    (kind,) = kinds
+    return mission_parameters(mission, kind)  # type: ignore[arg-type]
 
 
 def start_simulation(mission: Mission, extra_args: Sequence[str] = ()) -> SimProcess:

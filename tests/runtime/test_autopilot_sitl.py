@@ -4,6 +4,7 @@ asks for, the relays' cut and restore, the frame counter, the private network.""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 import socket
 import subprocess
@@ -30,6 +31,7 @@ from groundstation.runtime.autopilot_sitl import (
     fleet_plan,
     mission_parameters,
     private_network_missing,
+    sitl_mission,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -222,3 +224,24 @@ def test_a_private_network_is_loopback_only_and_its_own() -> None:
             assert r.stdout.strip() == "['lo']"
     finally:
         outside.close()
+
+
+@pytest.mark.parametrize(
+    ("autopilot", "form"), [("ardupilot", "tcp:127.0.0.1:"), ("px4", "udpin:0.0.0.0:")]
+)
+def test_a_mission_for_simulated_vehicles_flies_on_real_sitl_at_the_same_ports(
+    autopilot: str, form: str
+) -> None:
+    sim_mission = load_mission(ROOT / "examples" / "sitl-4.toml")
+    ports = [int(v.address.rsplit(":", 1)[1]) for v in sim_mission.vehicles]
+    if autopilot == "px4":
+        sim_mission = dataclasses.replace(
+            sim_mission,
+            vehicles=tuple(dataclasses.replace(v, autopilot="px4") for v in sim_mission.vehicles),
+        )
+    moved = sitl_mission(sim_mission, autopilot)  # type: ignore[arg-type]
+    assert [v.address for v in moved.vehicles] == [f"{form}{p}" for p in ports]
+    plans = fleet_plan(sim_mission, autopilot)  # type: ignore[arg-type]
+    assert [p.station_port for p in plans] == ports
+    # An address of the SITL form already is kept as it is.
+    assert sitl_mission(moved, autopilot).vehicles == moved.vehicles  # type: ignore[arg-type]
