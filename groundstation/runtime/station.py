@@ -1715,7 +1715,8 @@ class Station:
         )
 
     def _problems(self) -> tuple[str, ...]:
-        """One line per vehicle that did not fly the flock as told (for the summary)."""
+        """One line per vehicle that did not fly the flock as told, and one if the flock
+        came below its separation floor (for the summary)."""
         flocked = self._flock_start is not None
         out = []
         for v in self._vehicles:
@@ -1729,6 +1730,11 @@ class Station:
                 )
             elif never:
                 out.append(f"{v.vid} never flew the flock")
+        if self._violations:
+            out.append(
+                f"separation below the floor {self.separation_floor_m:.2f} m in "
+                f"{self._violations} cycles (closest {self._min_sep:.2f} m)"
+            )
         return tuple(out)
 
     def _shutdown(self) -> None:
