@@ -58,9 +58,12 @@ PAPER_SPREAD_M = 10.0  # half-width of the paper's start square for n = 10
 PAPER_N = 10
 
 
-def scenario_for(n: int, horizon: int, steps: int, seed: int | None = None) -> Scenario:
-    """The paper scenario with n vehicles at the paper's density and horizon H."""
-    base = load_builtin("paper")
+def scenario_for(
+    n: int, horizon: int, steps: int, seed: int | None = None, base_name: str = "paper"
+) -> Scenario:
+    """The paper scenario (or ``base_name``, e.g. ``"paper-3d"``) with n vehicles at the
+    paper's density and horizon H."""
+    base = load_builtin(base_name)
     raw = json.loads(json.dumps(base._raw or {}))
     raw["scenario"] = {
         "name": f"paper-n{n}-H{horizon}",
@@ -69,7 +72,8 @@ def scenario_for(n: int, horizon: int, steps: int, seed: int | None = None) -> S
     }
     raw["flock"]["horizon"] = horizon
     spread = PAPER_SPREAD_M * float(np.sqrt(n / PAPER_N))  # constant vehicles per area
-    raw["vehicles"] = {"random": {"count": n, "center_m": [0.0, 0.0], "spread_m": spread}}
+    center = [0.0] * int(raw["flock"].get("dim", 2))
+    raw["vehicles"] = {"random": {"count": n, "center_m": center, "spread_m": spread}}
     return scenario_from_mapping(raw, f"<bench n={n} H={horizon}>")
 
 
@@ -126,6 +130,8 @@ def run_case(
     epsilon: float | None = None,
     stop: StopRule | None = None,
     skip: int = 0,
+    rho: float | None = None,
+    safety_filter: bool | None = None,
 ) -> dict[str, Any]:
     """One closed-loop run of controller ``name`` on ``sc`` and its timing figures.
 
@@ -139,6 +145,10 @@ def run_case(
     admm = sc.admm if epsilon is None else replace(sc.admm, epsilon=epsilon)
     if stop is not None:
         admm = replace(admm, stop=stop)
+    if rho is not None:
+        admm = replace(admm, rho=rho)
+    if safety_filter is not None:
+        admm = replace(admm, safety_filter=safety_filter)
     ctrl = make_controller(name, sc.flock, admm, n)
     with daqp_timer() as timer:
         t0 = time.perf_counter()
@@ -175,6 +185,9 @@ def run_case(
         "mean_hop_diameter": float(hops.mean()),
         "max_iterations": admm.max_iterations,
         "epsilon": admm.epsilon,
+        "rho": admm.rho,
+        "safety_filter": admm.safety_filter,
+        "dim": sc.flock.dim,
         "fallbacks": int(sum(r.stats.fallbacks for r in res.records)),
         "min_separation_m": float(res.metrics.min_separation_m),
         "timed_min_separation_m": float(tail.min_separation_m),
@@ -248,6 +261,13 @@ def main() -> None:
     ap.add_argument(
         "--skip", type=int, default=0, help="untimed steps first (the flock forms in them)"
     )
+    ap.add_argument("--scenario", default="paper", help="built-in base scenario (paper-3d: 3-D)")
+    ap.add_argument("--rho", type=float, default=None, help="override the ADMM penalty ρ")
+    ap.add_argument(
+        "--no-safety-filter",
+        action="store_true",
+        help="the paper's controller alone (admm.safety_filter = false)",
+    )
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     if args.scaling:
@@ -267,11 +287,19 @@ def main() -> None:
     rows = []
     for n in ns:
         for h in hs:
-            sc = scenario_for(n, h, steps, args.seed)
+            sc = scenario_for(n, h, steps, args.seed, args.scenario)
             for name in controllers:
                 row = _median_of(
                     [
-                        run_case(name, sc, args.epsilon, args.stop, args.skip)
+                        run_case(
+                            name,
+                            sc,
+                            args.epsilon,
+                            args.stop,
+                            args.skip,
+                            args.rho,
+                            False if args.no_safety_filter else None,
+                        )
                         for _ in range(args.repeat)
                     ]
                 )
