@@ -69,6 +69,10 @@ def test_step_channels_have_named_columns_and_a_row_per_vehicle_and_step(
         "solver_ms",
         "fallbacks",
         "infeasible",
+        "filtered",
+        "kept",
+        "relaxed",
+        "separation_bound_m",
     ]
     assert len(rows) == STATION_STEPS
     assert [float(r["compute_ms"]) for r in rows].count(150.0) == 1

@@ -30,8 +30,22 @@ COM_OF_LOSS_T = 0.5
 """
 
 
+def _example_text() -> str:
+    """examples/sitl-4.toml without its own [parameters.ardupilot] table."""
+    text = (ROOT / "examples" / "sitl-4.toml").read_text()
+    start = text.index("[parameters.ardupilot]")
+    end = text.index("[[vehicles]]", start)
+    return text[:start] + text[end:]
+
+
 def _example() -> dict[str, Any]:
-    return tomllib.loads((ROOT / "examples" / "sitl-4.toml").read_text())
+    return tomllib.loads(_example_text())
+
+
+def test_the_example_requires_what_the_flock_relies_on() -> None:
+    rules = load_mission(ROOT / "examples" / "sitl-4.toml").parameters.ardupilot
+    assert ParameterRule("GUID_OPTIONS", equals=16.0) in rules
+    assert ParameterRule("GUID_TIMEOUT", maximum=0.5) in rules
 
 
 def _refused(data: dict[str, Any], key: str, words: str = "") -> None:
@@ -43,7 +57,7 @@ def _refused(data: dict[str, Any], key: str, words: str = "") -> None:
 
 def test_a_mission_says_what_it_requires_of_each_autopilot(tmp_path: Path) -> None:
     path = tmp_path / "m.toml"
-    path.write_text((ROOT / "examples" / "sitl-4.toml").read_text() + PARAMETERS)
+    path.write_text(_example_text() + PARAMETERS)
     required = load_mission(path).parameters
     assert required == ParameterRequirements(
         ardupilot=(

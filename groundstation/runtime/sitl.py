@@ -253,6 +253,9 @@ class SitlProcess(SimProcess):
             consecutive ``udpout:127.0.0.1`` ports with consecutive sysids).
         extra_args: Further ``sim.sitl`` options (e.g. ``["--ready-after", "1.0"]``).
         start_timeout_s: How long to wait for the ``ready`` line.
+        configure: Start the vehicles with the parameter values the mission's
+            ``[parameters.<autopilot>]`` require, as an operator configures real ones;
+            False: with the personality's defaults (what pre-arm must refuse).
     """
 
     def __init__(
@@ -261,6 +264,7 @@ class SitlProcess(SimProcess):
         *,
         extra_args: Sequence[str] = (),
         start_timeout_s: float = 20.0,
+        configure: bool = True,
     ) -> None:
         layout = sitl_layout(mission)
         self.layout = layout
@@ -290,7 +294,7 @@ class SitlProcess(SimProcess):
             "--autopilot",
             ",".join(v.autopilot for v in mission.vehicles),  # each its own personality
             # configured as the mission requires, as an operator configures real ones
-            *(f"--param={k}={v:.9g}" for k, v in _required(mission).items()),
+            *(f"--param={k}={v:.9g}" for k, v in (_required(mission) if configure else {}).items()),
             *extra_args,
         ]
         # A mission that installs its key meets vehicles without one, as out of the box.

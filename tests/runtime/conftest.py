@@ -62,8 +62,11 @@ def make_mission(data: dict[str, Any]) -> Mission:
 
 
 @contextmanager
-def sitl(mission: Mission, *extra: str) -> Iterator[SitlProcess]:
-    with closing(SitlProcess(mission, extra_args=["--ready-after", "1.0", *extra])) as proc:
+def sitl(mission: Mission, *extra: str, configure: bool = True) -> Iterator[SitlProcess]:
+    """The mission's simulated vehicles; ``configure=False``: with the autopilots' default
+    parameters instead of what the mission requires."""
+    args = ["--ready-after", "1.0", *extra]
+    with closing(SitlProcess(mission, extra_args=args, configure=configure)) as proc:
         yield proc
 
 

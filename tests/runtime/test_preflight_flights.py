@@ -31,7 +31,7 @@ def test_a_mission_requiring_a_gcs_failsafe_refuses_a_vehicle_without_one(
     }
     mission = make_mission(data)
     lines: list[str] = []
-    with sitl(mission) as proc:
+    with sitl(mission, configure=False) as proc:  # ArduCopter defaults
         _, summary = fly(mission, tmp_path / "flight.mcap", progress=lines.append)
         state = proc.state()
     assert not summary.completed
@@ -134,7 +134,7 @@ def test_px4_vehicles_are_refused_for_their_offboard_loss_action(lines: list[str
         "px4": {"COM_OBL_RC_ACT": {"one_of": [4, 5]}, "COM_OF_LOSS_T": {"max": 1.0}},
     }
     mission = make_mission(data)
-    with sitl(mission):
+    with sitl(mission, configure=False):  # PX4 defaults
         _, summary = fly(mission, progress=lines.append)
     assert not summary.completed
     for v in ("v1", "v2", "v3", "v4"):
