@@ -1,6 +1,7 @@
 """How real ArduCopter and PX4 answer the station's setpoints: velocity response, lag, overshoot.
 
 Run by hand:  python benchmarks/bench_autopilot_dynamics.py [--autopilot ardupilot px4]
+              python benchmarks/bench_autopilot_dynamics.py --autopilot sim-ardupilot sim-px4
 
 Starts one real SITL vehicle (``groundstation.runtime.autopilot_sitl``; ArduCopter with a
 fast boot, then at speed 1) in a private network namespace, takes off to 3 m in GUIDED /
@@ -22,13 +23,16 @@ It records LOCAL_POSITION_NED at 50 Hz, fits to each velocity-only step a first-
 response with dead time (K, τ, θ) and a second-order one (ω, ζ, θ), and reports overshoot,
 10-90 % rise time, the top speed of each run, and the dead time. Prints a table, writes
 ``benchmarks/results/bench_autopilot_dynamics.json`` and the figure
-``docs/figures/autopilot-velocity-response.png``. ``--param GUID_OPTIONS=16`` (and the
+``docs/figures/autopilot-velocity-response.png``. ``sim-ardupilot`` / ``sim-px4`` fly the
+same experiment against the project's simulated vehicle (``python -m sim.sitl``), to
+compare its fitted response with the real stack's. ``--param GUID_OPTIONS=16`` (and the
 like) runs ArduCopter with other parameters (``--out``/``--figure`` name the files).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -36,7 +40,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -450,19 +454,49 @@ def summarize(run: Run) -> dict[str, Any]:
 # --------------------------------------------------------------------------- main
 
 
+SIM_PORT = 14_600
+
+
+@contextlib.contextmanager
+def _simulated(personality: str, parameters: dict[str, float]) -> Iterator[str]:
+    """The project's simulated vehicle (``python -m sim.sitl``), ready at once: its
+    address."""
+    argv = [sys.executable, "-m", "sim.sitl", "--vehicles", "1", "--base-port", str(SIM_PORT)]
+    argv += ["--autopilot", personality, "--ready-after", "0"]
+    for name, value in parameters.items():
+        argv += ["--param", f"{name}={value:g}"]
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        yield f"udpout:127.0.0.1:{SIM_PORT}"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
 def experiment(
     autopilot: str, workdir: Path, parameters: dict[str, float] | None = None
 ) -> dict[str, Any]:
-    mission = _mission(autopilot)
-    with AutopilotFleet(
-        mission,
-        autopilot,  # type: ignore[arg-type]
-        workdir=workdir,
-        fast_boot=True,
-        wait_ready=True,
-        parameters=parameters if autopilot == "ardupilot" else None,
-    ):
-        v = Vehicle(autopilot, mission.vehicles[0].address)
+    """``autopilot``: ``ardupilot`` / ``px4`` (the real SITL) or ``sim-ardupilot`` /
+    ``sim-px4`` (the project's simulated vehicle with that personality)."""
+    personality = autopilot.removeprefix("sim-")
+    mission = _mission(personality)
+    params = parameters if personality == "ardupilot" else None
+    vehicle: contextlib.AbstractContextManager[Any]
+    if autopilot.startswith("sim-"):
+        vehicle = _simulated(personality, params or {})
+    else:
+        vehicle = AutopilotFleet(
+            mission,
+            personality,  # type: ignore[arg-type]
+            workdir=workdir,
+            fast_boot=True,
+            wait_ready=True,
+            parameters=params,
+        )
+    with vehicle as fleet:
+        address = fleet if isinstance(fleet, str) else mission.vehicles[0].address
+        v = Vehicle(personality, address)
         take_off(v)
         runs = [fly(v, "step", 16.0, steps)]
         with ThreadPoolExecutor(1) as pool:  # fit while the vehicle keeps its setpoints
@@ -553,7 +587,11 @@ def plot(results: dict[str, Any], path: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
-        "--autopilot", nargs="+", choices=("ardupilot", "px4"), default=["ardupilot", "px4"]
+        "--autopilot",
+        nargs="+",
+        choices=("ardupilot", "px4", "sim-ardupilot", "sim-px4"),
+        default=["ardupilot", "px4"],
+        help="real SITL, or sim-*: the project's simulated vehicle with that personality",
     )
     ap.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks/results/bench_autopilot_dynamics.json"

@@ -33,6 +33,13 @@ Behaviour a client must know (all times are vehicle time since boot, seconds):
   ArduCopter ignores it and PX4 moves its frame to it. ArduCopter takes the altitude of
   a given origin for that of its local z = 0 (its z stays relative to where it started),
   PX4's frame is geometric about the origin in all three axes.
+* Its response to GUIDED / OFFBOARD targets is the real stack's, fitted to its SITL
+  (:data:`GUIDED_RESPONSES`, docs/autopilots.md): a first-order velocity loop
+  (ArduCopter τ 0.53 s, PX4 0.94 s) with the acceleration fed forward, each target in
+  effect a dead time after it arrives (ArduCopter 215 ms, PX4 none);
+  ``VehicleConfig.response`` gives another (:data:`IDEAL_RESPONSE`, the earlier
+  τ 0.33 s without dead time). ArduCopter's position catch-up with GUID_OPTIONS bit 4
+  clear is not modelled: the simulated vehicle flies as with GUID_OPTIONS = 16.
 * A HEARTBEAT is sent at once whenever the mode or the arming state changes, besides
   the 1 Hz stream.
 * Refusals are COMMAND_ACK ``MAV_RESULT_FAILED`` (state does not allow it) or
@@ -60,6 +67,7 @@ import struct
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
@@ -97,6 +105,35 @@ AIRBORNE_HEIGHT_M = 0.05
 FORCE_DISARM_MAGIC = 21196
 """``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in flight (a kill)."""
 VELOCITY_GAIN_PER_S = 3.0
+"""The velocity loop of the vehicle's own modes (hold, takeoff, land), 1/s."""
+
+
+@dataclass(frozen=True, slots=True)
+class GuidedResponse:
+    """How a vehicle answers GUIDED / OFFBOARD velocity targets: a first-order velocity
+    loop with dead time, ``a = (v_target - v) / time_constant_s + a_feedforward``, each
+    target taking effect ``dead_time_s`` after it arrives.
+
+    Attributes:
+        time_constant_s: τ of the velocity loop, s (> 0).
+        dead_time_s: θ, s (>= 0, < 1).
+    """
+
+    time_constant_s: float
+    dead_time_s: float
+
+
+GUIDED_RESPONSES: dict[str, GuidedResponse] = {
+    # Fitted to real SITL's velocity-only steps (benchmarks/bench_autopilot_dynamics.py,
+    # docs/autopilots.md): ArduCopter 4.7 with GUID_OPTIONS = 16 (what the examples
+    # require) K 0.98, τ 0.53 s, θ 215 ms; PX4 1.16 SIH τ 0.94 s, θ 0 (K 0.83 there is
+    # SIH's, not modelled: the loop settles on its target).
+    "ardupilot": GuidedResponse(time_constant_s=0.53, dead_time_s=0.215),
+    "px4": GuidedResponse(time_constant_s=0.94, dead_time_s=0.0),
+}
+"""Each personality's response to its targets, as measured against the real stack."""
+IDEAL_RESPONSE = GuidedResponse(time_constant_s=1.0 / VELOCITY_GAIN_PER_S, dead_time_s=0.0)
+"""The project's earlier idealised loop (τ 0.33 s, no dead time), for comparisons."""
 POSITION_GAIN_PER_S = 1.0
 HOLD_CAPTURE_SPEED_MPS = 0.2
 """A braking vehicle captures its hold position once slower than this."""
@@ -449,6 +486,8 @@ class VehicleConfig:
         parameters: (name, value) set at boot over the personality's defaults (as an
             operator configures a vehicle before a mission); a name it does not answer
             is refused.
+        response: How it answers GUIDED / OFFBOARD velocity targets; None: the
+            personality's, fitted to the real stack (:data:`GUIDED_RESPONSES`).
         altitude_error_m: How far the estimator's altitude reads above the truth (m):
             LOCAL_POSITION_NED's z and the home set from it are off by this, as a real
             barometer-based estimate drifts (PX4 SITL measured its home 0.75 m below to
@@ -473,6 +512,7 @@ class VehicleConfig:
     altitude_error_m: float = 0.0
     parameters: tuple[tuple[str, float], ...] = ()
     ekf_origin: GeodeticPoint | None = None
+    response: GuidedResponse | None = None
 
     def __post_init__(self) -> None:
         for key, value, low, high in (
@@ -514,6 +554,17 @@ class VehicleConfig:
         if self.autopilot not in AUTOPILOTS:
             raise ConfigError(
                 ARGUMENTS_SOURCE, "vehicle.autopilot", f"must be one of {', '.join(AUTOPILOTS)}"
+            )
+        if self.response is not None and not (
+            isinstance(self.response, GuidedResponse)
+            and _finite(self.response.time_constant_s, self.response.dead_time_s)
+            and self.response.time_constant_s > 0.0
+            and 0.0 <= self.response.dead_time_s < 1.0
+        ):
+            raise ConfigError(
+                ARGUMENTS_SOURCE,
+                "vehicle.response",
+                "must be a GuidedResponse with time_constant_s > 0 and dead_time_s in [0, 1)",
             )
         known = {name for name, _, _ in PARAMETER_TABLES[self.autopilot]}
         for name, number in self.parameters:
@@ -777,6 +828,9 @@ class SimVehicle:
         self._takeoff_altitude_m = 0.0
         self._auto_disarm_at: float | None = None
         self._target: _Target | None = None
+        # Targets received but not in effect yet (the response's dead time), oldest first.
+        self._pending: deque[_Target] = deque()
+        self._response = config.response or GUIDED_RESPONSES[config.autopilot]
         self._hold_ne: np.ndarray | None = None
         self._hold_d: float | None = None
         self._battery_fraction = 1.0
@@ -1091,6 +1145,21 @@ class SimVehicle:
     # ---------------------------------------------------------------- physics
 
     def _integrate(self, dt: float) -> None:
+        if (
+            self._phase is _Phase.GROUND
+            and self._px4
+            and self._armed
+            and self._px4_mode is Px4Mode.OFFBOARD
+            and self._active_target() is not None
+            and self._track_target()[1] < 0.0
+        ):
+            # PX4 leaves the ground in OFFBOARD on a setpoint that climbs (no takeoff
+            # command, as real PX4 SITL does); ArduCopter's GUIDED needs its takeoff.
+            self._phase = _Phase.FLYING
+            self._landed = False
+            self._auto_disarm_at = None
+            self._landed_disarm_at = None
+            self._statustext(mavlink2.MAV_SEVERITY_INFO, "Takeoff detected")
         if self._phase is _Phase.GROUND:
             self._accel = np.zeros(3)
             self._velocity = np.zeros(3)
@@ -1133,7 +1202,7 @@ class SimVehicle:
         self._velocity = np.zeros(3)
         self._phase = _Phase.GROUND
         self._landed = True
-        self._target = None
+        self._drop_targets()
         self._hold_ne = None
         self._hold_d = None
         if was_falling or not self._armed:
@@ -1178,7 +1247,13 @@ class SimVehicle:
         a_z = float(min(max(a_z, -cfg.max_accel_mps2), cfg.max_accel_mps2))
         return np.array([a_h[0], a_h[1], a_z])
 
+    def _drop_targets(self) -> None:
+        self._target = None
+        self._pending.clear()
+
     def _active_target(self) -> _Target | None:
+        while self._pending and self._pending[0].time_s <= self._time_s:
+            self._target = self._pending.popleft()
         target = self._target
         if target is None:
             return None
@@ -1210,7 +1285,7 @@ class SimVehicle:
             v_cmd = v_cmd + POSITION_GAIN_PER_S * (target.position_ned_m - self._position)
         v_cmd[:2] = _norm_clamp(v_cmd[:2], self._config.max_speed_mps)
         v_cmd[2] = min(max(v_cmd[2], -MAX_CLIMB_RATE_MPS), MAX_DESCENT_RATE_MPS)
-        a = VELOCITY_GAIN_PER_S * (v_cmd - self._velocity)
+        a = (v_cmd - self._velocity) / self._response.time_constant_s
         if kind in (_Kind.VEL_ACC, _Kind.POS_VEL_ACC):
             a = a + target.accel_ned_mps2
         return a[:2], float(a[2])
@@ -1275,7 +1350,7 @@ class SimVehicle:
         self._revert = None
         changed = mode is not self._mode
         self._mode = mode
-        self._target = None
+        self._drop_targets()
         self._hold_ne = None
         self._hold_d = None
         if self._phase is _Phase.TAKEOFF and mode is not CopterMode.GUIDED:
@@ -1296,7 +1371,7 @@ class SimVehicle:
             self._home_ned = self._estimated_position()
         if not armed and self._phase is not _Phase.GROUND:
             self._phase = _Phase.FALLING
-            self._target = None
+            self._drop_targets()
         self._send(self._build(MSG_HEARTBEAT))
 
     def _arm(self) -> int:
@@ -1349,7 +1424,7 @@ class SimVehicle:
         self._phase = _Phase.TAKEOFF
         self._takeoff_altitude_m = altitude_m
         self._auto_disarm_at = None
-        self._target = None
+        self._drop_targets()
         self._hold_ne = None
         self._hold_d = None
         return mavlink2.MAV_RESULT_ACCEPTED
@@ -1515,7 +1590,7 @@ class SimVehicle:
         self._revert = None
         self._px4_mode = mode
         self._mode = PX4_BEHAVIOUR[mode]
-        self._target = None
+        self._drop_targets()
         self._hold_ne = None
         self._hold_d = None
         if self._phase is _Phase.TAKEOFF and mode is not Px4Mode.TAKEOFF:
@@ -1682,7 +1757,12 @@ class SimVehicle:
         if self._phase is _Phase.TAKEOFF:
             self._counts["setpoints_ignored_takeoff"] += 1
             return
-        self._target = _Target(kind, pos, vel, acc, self._time_s)
+        # In effect a dead time later (its GUID_TIMEOUT counts from then).
+        target = _Target(kind, pos, vel, acc, self._time_s + self._response.dead_time_s)
+        if self._response.dead_time_s > 0.0:
+            self._pending.append(target)
+        else:
+            self._target = target
         self._counts["setpoints_accepted"] += 1
 
     def _on_vision(self, msg: Any) -> None:
@@ -2449,7 +2529,9 @@ __all__ = [
     "ARDUCOPTER_PARAMETERS",
     "DEFAULT_STREAM_RATES_HZ",
     "FORCE_DISARM_MAGIC",
+    "GUIDED_RESPONSES",
     "GUID_TIMEOUT_S",
+    "IDEAL_RESPONSE",
     "MODE_REVERT_DELAY_S",
     "PARAMETER_TABLES",
     "PX4_PARAMETERS",
@@ -2459,6 +2541,7 @@ __all__ = [
     "TYPE_MASK_VELOCITY_ACCEL",
     "CopterMode",
     "FleetVehicleState",
+    "GuidedResponse",
     "LinkCounts",
     "ReceiveResult",
     "SimFleet",

@@ -21,11 +21,15 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from groundstation.errors import ConfigError
 from sim.mavlink_vehicle import (
     FORCE_DISARM_MAGIC,
+    GUIDED_RESPONSES,
+    IDEAL_RESPONSE,
     SIGNING_NOTICE,
     TYPE_MASK_ACCEL,
     TYPE_MASK_POSITION,
     TYPE_MASK_VELOCITY,
     CopterMode,
+    GuidedResponse,
+    Px4Mode,
     SimFleet,
     SimVehicle,
     VehicleConfig,
@@ -220,8 +224,8 @@ def test_takeoff_climbs_at_one_metre_per_second_and_ignores_setpoints_on_the_way
     state = link.state
     assert abs(state.position_ned_m[2] + 2.0) < 0.1 and not state.taking_off
     assert _of(msgs, "EXTENDED_SYS_STATE")[-1].landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR
-    # Once at altitude, setpoints are taken again.
-    link.run(0.5, lambda: link.send(_setpoint(TYPE_MASK_VELOCITY, vel=(1.0, 0.0, 0.0))))
+    # Once at altitude, setpoints are taken again (acting through the fitted loop).
+    link.run(1.0, lambda: link.send(_setpoint(TYPE_MASK_VELOCITY, vel=(1.0, 0.0, 0.0))))
     assert link.state.velocity_ned_mps[0] > 0.5
 
 
@@ -229,16 +233,16 @@ def test_velocity_setpoint_moves_at_the_commanded_velocity_in_ned() -> None:
     link = _airborne()
     start = np.array(link.state.position_ned_m)
     velocity = (1.0, -2.0, -0.5)  # north, west, up
-    msgs = link.run(4.0, lambda: link.send(_setpoint(TYPE_MASK_VELOCITY, vel=velocity)))
+    msgs = link.run(6.0, lambda: link.send(_setpoint(TYPE_MASK_VELOCITY, vel=velocity)))
     assert np.allclose(link.state.velocity_ned_mps, velocity, atol=1e-3)
     moved = np.array(link.state.position_ned_m) - start
-    assert moved[0] > 3.0 and moved[1] < -6.0 and moved[2] < -1.5
+    assert moved[0] > 4.5 and moved[1] < -9.0 and moved[2] < -2.25
     last = _of(msgs, "LOCAL_POSITION_NED")[-1]
     assert np.allclose([last.vx, last.vy, last.vz], velocity, atol=0.01)
     age_s = link.state.time_s - last.time_boot_ms / 1000.0
     then = np.array(link.state.position_ned_m) - age_s * np.array(velocity)
     assert np.allclose([last.x, last.y, last.z], then, atol=5e-3)
-    assert link.state.counts.setpoints_accepted == 400
+    assert link.state.counts.setpoints_accepted == 600
 
 
 def test_acceleration_and_speed_limits_hold() -> None:
@@ -254,7 +258,7 @@ def test_acceleration_and_speed_limits_hold() -> None:
         link.send(_setpoint(TYPE_MASK_VELOCITY, vel=(10.0, 10.0, 0.0)))
         record()
 
-    link.run(4.0, fast)
+    link.run(5.0, fast)
     assert max(accels) <= 2.0 + 1e-9 and max(accels) > 1.9
     assert max(speeds) <= 4.0 + 1e-9 and speeds[-1] > 3.99
     accels.clear()
@@ -269,16 +273,16 @@ def test_acceleration_and_speed_limits_hold() -> None:
     def climb_fast() -> None:
         link.send(_setpoint(TYPE_MASK_VELOCITY, vel=(0.0, 0.0, -10.0)))
 
-    link.run(3.0, climb_fast)
+    link.run(4.0, climb_fast)
     assert -2.5 - 1e-9 <= link.state.velocity_ned_mps[2] < -2.45
 
 
 def test_guid_timeout_brakes_to_a_hover_three_seconds_after_the_last_setpoint() -> None:
     link = _airborne()
-    link.run(1.0, lambda: link.send(_setpoint(TYPE_MASK_VELOCITY, vel=(2.0, 0.0, 0.0))))
-    link.run(2.9)
+    link.run(2.5, lambda: link.send(_setpoint(TYPE_MASK_VELOCITY, vel=(2.0, 0.0, 0.0))))
+    link.run(2.4)
     assert link.state.velocity_ned_mps[0] == pytest.approx(2.0, abs=1e-3)
-    link.run(3.0)
+    link.run(3.5)
     assert np.linalg.norm(link.state.velocity_ned_mps) < 0.05
     held = link.state.position_ned_m
     link.run(2.0)
@@ -836,3 +840,48 @@ def test_sitl_process_outlives_its_stdin_and_exits_cleanly_on_sigterm() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.parametrize(
+    ("autopilot", "response"), [("ardupilot", None), ("px4", None), ("ardupilot", "ideal")]
+)
+def test_velocity_targets_act_through_the_fitted_loop_a_dead_time_later(
+    autopilot: str, response: str | None
+) -> None:
+    """The response of GUIDED / OFFBOARD targets is the one fitted to real SITL: nothing
+    until the dead time, then the first-order step 1 - exp(-(t - θ) / τ)."""
+    config: dict[str, Any] = {"autopilot": autopilot}
+    if response == "ideal":
+        config["response"] = IDEAL_RESPONSE
+    fitted = config.get("response") or GUIDED_RESPONSES[autopilot]
+    if autopilot == "px4":
+        from tests.sim.test_px4_personality import _taken_off
+
+        px4 = _taken_off()
+        px4.run(0.5, px4.hover_setpoint)
+        assert px4.px4_mode(Px4Mode.OFFBOARD) == CMD.MAV_RESULT_ACCEPTED
+        px4.run(3.0, px4.hover_setpoint)
+        link: CoreLink = px4
+    else:
+        link = _airborne(**config)
+    assert abs(link.state.velocity_ned_mps[0]) < 1e-3
+    speeds: list[float] = []
+
+    def send() -> None:
+        link.send(_setpoint(TYPE_MASK_VELOCITY, vel=(1.0, 0.0, 0.0)))
+        speeds.append(link.state.velocity_ned_mps[0])
+
+    link.run(fitted.dead_time_s + 3.0 * fitted.time_constant_s, send)
+    t = DT_S * np.arange(len(speeds))  # speeds[i]: before step i, i.e. at t[i]
+    expected = 1.0 - np.exp(-np.clip(t - fitted.dead_time_s, 0.0, None) / fitted.time_constant_s)
+    assert np.max(np.abs(np.array(speeds) - expected)) < 0.03
+    if fitted.dead_time_s > 0.0:
+        early = np.array(speeds)[t < fitted.dead_time_s]
+        assert len(early) > 10 and np.max(np.abs(early)) < 1e-3
+
+
+def test_a_response_with_an_impossible_value_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"vehicle\.response"):
+        VehicleConfig(sysid=1, response=GuidedResponse(time_constant_s=0.0, dead_time_s=0.1))
+    with pytest.raises(ConfigError, match=r"vehicle\.response"):
+        VehicleConfig(sysid=1, response=GuidedResponse(time_constant_s=0.5, dead_time_s=1.5))

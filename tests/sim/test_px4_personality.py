@@ -169,7 +169,7 @@ def test_in_loiter_setpoints_are_ignored_and_offboard_needs_a_recent_one() -> No
     assert link.state.counts.setpoints_ignored_mode == ignored + 100
     assert link.state.position_ned_m[1] == pytest.approx(before.position_ned_m[1], abs=0.02)
     assert link.px4_mode(Px4Mode.OFFBOARD) == ACCEPTED  # setpoints came: offered now
-    link.run(2.0, lambda: link.hover_setpoint(east=1.0))
+    link.run(4.0, lambda: link.hover_setpoint(east=1.0))  # τ 0.94 s: 4 τ
     assert link.state.velocity_ned_mps[1] == pytest.approx(1.0, abs=0.05)
     assert link.state.mode_name == "OFFBOARD"
 
@@ -234,3 +234,15 @@ def test_personality_config_and_arguments_are_strict() -> None:
     assert errors == [0.3, 0.0]  # the PX4 home off its EKF origin, by default
     with pytest.raises(ConfigError, match="autopilot"):
         build_fleet(build_parser().parse_args(["--vehicles", "2", "--autopilot", "px4,px4,px4"]))
+
+
+def test_offboard_takes_off_on_a_climbing_setpoint_without_a_takeoff_command() -> None:
+    """As real PX4 SITL did for the dynamics experiment: armed in OFFBOARD on the ground,
+    a setpoint that climbs lifts it; one that holds (vz = 0) leaves it on the ground."""
+    link = _armed_in_offboard()
+    link.run(1.0, _streaming(link))
+    assert link.state.position_ned_m[2] == 0.0 and link.state.armed
+    link.run(3.0, _streaming(link, down=-1.0))
+    assert link.state.position_ned_m[2] < -1.5
+    assert "Takeoff detected" in _texts(link.log)
+    assert link.state.mode_name == "OFFBOARD" and link.state.armed
