@@ -32,7 +32,8 @@ a fence that does not contain the start positions is a
     [world]          origin_lla = [lat_deg, lon_deg, alt_amsl_m] or anchor = "v1";
                      share_origin (bool, default true), start_tolerance_m (default 1)
     [[vehicles]]     id, address (pymavlink connection string), sysid, start_m,
-                     bridge ("mavlink"), autopilot ("ardupilot" | "px4")
+                     bridge ("mavlink"), autopilot ("ardupilot" | "px4"),
+                     response_delay_s (default by autopilot, RESPONSE_DELAY_S)
     [[sequence]]     action = connect | prearm | arm | takeoff (altitude_m) |
                      flock (duration_s) | land; default: all six in that order
 
@@ -63,6 +64,7 @@ given to the vehicles that need one.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -106,7 +108,25 @@ _TOP = (
     "vehicles",
     "sequence",
 )
-_VEHICLE_KEYS = ("id", "address", "sysid", "start_m", "bridge", "autopilot", "body")
+_VEHICLE_KEYS = (
+    "id",
+    "address",
+    "sysid",
+    "start_m",
+    "bridge",
+    "autopilot",
+    "body",
+    "response_delay_s",
+)
+RESPONSE_DELAY_S = {"ardupilot": 0.2, "px4": 0.0}
+"""An autopilot's dead time between a setpoint's sending and its effect, by default
+(docs/autopilots.md: ArduCopter 4.7 SITL in GUIDED 0.21 s, PX4 1.16 SIH none measured);
+a Crazyflie's commander is taken to act at once."""
+VELOCITY_LEAD = {"ardupilot": 0.5, "px4": 1.0}
+"""How far into a control step the velocity target of a flock setpoint lies, by autopilot
+(the station sends the planned velocity there with the input fed forward; half-way for a
+loop that follows the feed-forward, ArduCopter and a Crazyflie; one step for PX4, whose
+loop follows it at about 84 %: docs/autopilots.md, "With the delay compensated")."""
 _MOCAP_KEYS = (
     "system",
     "address",
@@ -185,6 +205,10 @@ class VehicleSpec:
             address is its cflib URI, ``radio://...`` or ``udp://host:port``).
         autopilot: ``"ardupilot"`` or ``"px4"``.
         body: Its rigid-body name in the mocap system (default: its id).
+        response_delay_s: Its dead time from a setpoint's sending to its effect; the
+            station plans from the state it will be in by then
+            (:mod:`groundstation.runtime.delay`). Default: :data:`RESPONSE_DELAY_S` of
+            its autopilot for MAVLink, 0 for a Crazyflie.
     """
 
     vehicle_id: str
@@ -194,9 +218,17 @@ class VehicleSpec:
     bridge: str = "mavlink"
     autopilot: str = "ardupilot"
     body: str = ""
+    response_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "start_enu_m", frozen_array(self.start_enu_m, shape=(2,)))
+        if not (math.isfinite(self.response_delay_s) and 0.0 <= self.response_delay_s <= 1.0):
+            raise ValueError(f"response_delay_s must be in [0, 1] s, got {self.response_delay_s}")
+
+
+def velocity_lead(vehicle: VehicleSpec) -> float:
+    """:data:`VELOCITY_LEAD` of the vehicle's autopilot (MAVLink), half-way otherwise."""
+    return VELOCITY_LEAD[vehicle.autopilot] if vehicle.bridge == "mavlink" else 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -625,6 +657,10 @@ def _vehicle_specs(p: TomlParser, raw: object, flock: FlockParams) -> tuple[Vehi
         autopilot = p.string(table.get("autopilot", "ardupilot"), f"{key}.autopilot")
         if autopilot not in AUTOPILOTS:
             raise p.fail(f"{key}.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
+        default_delay = RESPONSE_DELAY_S[autopilot] if bridge == "mavlink" else 0.0
+        delay = p.number(table.get("response_delay_s", default_delay), f"{key}.response_delay_s")
+        if not 0.0 <= delay <= 1.0:
+            raise p.fail(f"{key}.response_delay_s", f"must be in [0, 1] s, got {delay:g}")
         for j, other in enumerate(out):
             if other.vehicle_id == vid:
                 raise p.fail(f"{key}.id", f"{vid!r} is also vehicles[{j}].id")
@@ -644,7 +680,7 @@ def _vehicle_specs(p: TomlParser, raw: object, flock: FlockParams) -> tuple[Vehi
                 f"{key}.address",
                 f"a Crazyflie needs a radio://, udp:// or usb:// URI, got {address!r}",
             )
-        out.append(VehicleSpec(vid, address, sysid, start, bridge, autopilot, body))
+        out.append(VehicleSpec(vid, address, sysid, start, bridge, autopilot, body, delay))
     return tuple(out)
 
 
@@ -886,6 +922,8 @@ def _key_from_hex(p: TomlParser, text: str, key: str) -> bytes:
 
 __all__ = [
     "ACTIONS",
+    "RESPONSE_DELAY_S",
+    "VELOCITY_LEAD",
     "Mission",
     "MissionSettings",
     "MocapSettings",
@@ -898,4 +936,5 @@ __all__ = [
     "load_mission",
     "mission_from_mapping",
     "resolve_mission",
+    "velocity_lead",
 ]

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from groundstation.errors import ConfigError
-from groundstation.missions import load_mission, mission_from_mapping
+from groundstation.missions import (
+    RESPONSE_DELAY_S,
+    load_mission,
+    mission_from_mapping,
+    velocity_lead,
+)
 from groundstation.safety.monitors import Action
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -206,3 +211,28 @@ def test_crazyflies_under_mocap_need_uris_and_a_mocap_table() -> None:
     bad = tomllib.loads((ROOT / "examples" / "experiment-cf.toml").read_text())
     bad["vehicles"][1]["body"] = "cf1"
     _refused(bad, "obstacles", "distinct")
+
+
+def test_a_vehicles_response_delay_defaults_by_autopilot_and_is_checked() -> None:
+    data = _example()
+    data["vehicles"][1]["autopilot"] = "px4"
+    data["vehicles"][2]["response_delay_s"] = 0.35
+    m = mission_from_mapping(data, "mission.toml")
+    delays = [v.response_delay_s for v in m.vehicles]
+    assert delays[:3] == [RESPONSE_DELAY_S["ardupilot"], RESPONSE_DELAY_S["px4"], 0.35]
+    assert RESPONSE_DELAY_S["ardupilot"] > 0.0 == RESPONSE_DELAY_S["px4"]
+    for bad in (-0.1, 1.5, float("nan")):
+        data = _example()
+        data["vehicles"][0]["response_delay_s"] = bad
+        _refused(data, "vehicles[0].response_delay_s")
+    data = _example("experiment-cf.toml")
+    assert all(v.response_delay_s == 0.0 for v in mission_from_mapping(data, "m").vehicles)
+
+
+def test_the_velocity_target_lies_half_a_step_ahead_but_one_step_for_px4() -> None:
+    data = _example()
+    data["vehicles"][1]["autopilot"] = "px4"
+    m = mission_from_mapping(data, "mission.toml")
+    assert [velocity_lead(v) for v in m.vehicles[:2]] == [0.5, 1.0]
+    cf = mission_from_mapping(_example("experiment-cf.toml"), "m")
+    assert {velocity_lead(v) for v in cf.vehicles} == {0.5}

@@ -64,12 +64,13 @@ from groundstation.control.types import (
 )
 from groundstation.errors import GroundStationError
 from groundstation.geodesy import GeodeticPoint
-from groundstation.missions import ACTIONS, Mission, ReferencePlan
+from groundstation.missions import ACTIONS, Mission, ReferencePlan, velocity_lead
 from groundstation.runtime.compose import (
     known_world_origin,
     obstacle_body_id,
     world_origin_from_anchor,
 )
+from groundstation.runtime.delay import InputHistory
 from groundstation.runtime.gap import TOPIC_COST_GAP, GapMonitor, cost_gap_payload
 from groundstation.runtime.logsink import LogSink
 from groundstation.runtime.shards import controller_processes
@@ -324,6 +325,8 @@ class _Vehicle:
     disobeying: bool = False  # it left the mode that obeys setpoints while steered
     lost_control: str = ""  # why it did not obey (for the summary)
     flock_cycles: int = 0  # control cycles under flock control in GUIDED
+    inputs: InputHistory = field(default_factory=lambda: InputHistory(0.0))  # sent, for (delay)
+    velocity_lead: float = 0.5  # where in the step its velocity target is (_flock_setpoint)
 
 
 class Station:
@@ -387,6 +390,9 @@ class Station:
             )
             for i, spec in enumerate(mission.vehicles)
         ]
+        for v, spec in zip(self._vehicles, mission.vehicles, strict=True):
+            v.inputs = InputHistory(spec.response_delay_s)
+            v.velocity_lead = velocity_lead(spec)
         self._by_id = {v.vid: v for v in self._vehicles}
         self.supervisor = SafetySupervisor(
             mission.interlocks, mission.fence, [v.vid for v in self._vehicles]
@@ -1264,9 +1270,14 @@ class Station:
                 and now - pose.time_s <= pose_timeout
             )
             if under_control and pose is not None:
-                states[v.index] = np.concatenate(
-                    [pose.position_enu_m[:2], pose.velocity_enu_mps[:2]]
+                # Plan from where the vehicle will be when this step's input acts.
+                p, vel = v.inputs.predict(
+                    pose.position_enu_m[:2],
+                    pose.velocity_enu_mps[:2],
+                    pose.time_s,
+                    now + v.inputs.delay_s,
                 )
+                states[v.index] = np.concatenate([p, vel])
                 poses[v.index] = pose
                 if views[v.vid].telemetry.mode is FlightMode.GUIDED:
                     v.flock_cycles += 1
@@ -1302,7 +1313,8 @@ class Station:
             v.last_input = np.asarray(msg.result.input_mps2)
             v.plan, v.plan_t = msg.result.plan_mps2, now
             pose = poses[msg.sender]
-            sp = self._flock_setpoint(v, pose, v.last_input)
+            planned_v = states[msg.sender][flock.dim :]
+            sp = self._flock_setpoint(v, pose, planned_v, v.last_input)
             self._send(v, sp, pose)
 
         result = self._dmpc.step(
@@ -1315,7 +1327,7 @@ class Station:
         self._compute.append(result.compute_ms)
         self._last_step = result
         for i in result.late:
-            self._fly_last_plan(self._vehicles[i], poses[i], now)
+            self._fly_last_plan(self._vehicles[i], poses[i], states[i][flock.dim :], now)
         self._offer_gap(states, reference, obstacles, result)
 
     def _offer_gap(
@@ -1348,7 +1360,7 @@ class Station:
                     TOPIC_COST_GAP, cost_gap_payload(g), max(self._clock() - self._t0, 0.0)
                 )
 
-    def _fly_last_plan(self, v: _Vehicle, pose: Pose, now: float) -> None:
+    def _fly_last_plan(self, v: _Vehicle, pose: Pose, planned_v: FloatArray, now: float) -> None:
         """A late worker's vehicle: the next input of its last plan, shifted (33).
 
         Its controller's result did not come in time, so rather than keep the last
@@ -1363,7 +1375,7 @@ class Station:
             return
         v.late_plan_steps += 1
         v.last_input = np.asarray(v.plan[shift])
-        self._send(v, self._flock_setpoint(v, pose, v.last_input), pose)
+        self._send(v, self._flock_setpoint(v, pose, planned_v, v.last_input), pose)
 
     def _hold_overridden(self, views: Mapping[str, VehicleView]) -> None:
         """BRAKE (and pause, and an operator hold): stop, then hold where the stop ends.
@@ -1432,9 +1444,22 @@ class Station:
         err = v.home_z + self._altitude_m - float(pose.position_enu_m[2])
         return self.mission.settings.altitude_gain * err
 
-    def _flock_setpoint(self, v: _Vehicle, pose: Pose, u: FloatArray) -> Setpoint:
+    def _flock_setpoint(
+        self, v: _Vehicle, pose: Pose, planned_v: FloatArray, u: FloatArray
+    ) -> Setpoint:
+        """``u`` as a velocity target with ``u`` as its feed-forward.
+
+        ``planned_v`` is the velocity the step planned from: the measured one moved on
+        through the inputs in flight (:mod:`.delay`), the vehicle's velocity when this
+        setpoint acts. The target is the planned velocity ``velocity_lead`` of the way
+        through the step (3). Half-way for a velocity loop that follows the feed-forward,
+        a(t) = u + (v_target − v(t))/τ (ArduCopter, a Crazyflie): it then averages u over
+        the step, where the velocity one step ahead adds ts·u/(2τ) to every input (9 % on
+        ArduCopter, τ ≈ 0.53 s, at ts = 0.1 s). One step ahead for PX4, whose loop
+        follows the feed-forward at about 84 % (``missions.VELOCITY_LEAD``).
+        """
         ts = self.mission.flock.sample_time_s
-        vxy = pose.velocity_enu_mps[:2] + ts * u  # the planned velocity one step ahead (3)
+        vxy = planned_v + v.velocity_lead * ts * u
         vel = np.array([vxy[0], vxy[1], self._vertical_velocity(v, pose)])
         acc = np.array([u[0], u[1], 0.0])
         return Setpoint(SetpointKind.VELOCITY_ACCEL, vel, acc)
@@ -1455,6 +1480,7 @@ class Station:
             return
         try:
             v.bridge.send_setpoint(checked.setpoint)
+            v.inputs.record(now, checked.setpoint.accel_enu_mps2[:2])
             v.last_setpoint = checked.setpoint
             v.setpoint_refused = False
         except (BridgeError, ValueError) as e:
