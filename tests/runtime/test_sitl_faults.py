@@ -128,8 +128,10 @@ def test_a_battery_drained_to_critical_lands_the_vehicle() -> None:
 def test_a_vehicle_pushed_toward_the_fence_is_stopped_before_it() -> None:
     data = mission_data(flock_s=9.0)
     data["geofence"]["min_m"][1] = -2.5  # the south wall, 2.5 m from v1 and v2
-    # v2 stands at (2.5, 0); push it south (NED -north = ENU -y) harder than ū.
-    summary, state, _ = _fly_with_fault(data, lambda p, s: p.command("push 2 -1.3 0 0"))
+    # v2 stands at (2.5, 0); push it south (NED -north = ENU -y) harder than it can hold:
+    # ū from the station, and about 0.4 ū more from its velocity loop, which the station's
+    # velocity target asks for against a push the delay compensation does not foresee.
+    summary, state, _ = _fly_with_fault(data, lambda p, s: p.command("push 2 -2.0 0 0"))
     _others_flew_and_landed(summary, state)
     assert "geofence" in _event_kinds(summary, FAULTY)
     assert _faulty(summary).action in (Action.BRAKE.name, Action.LAND.name)
