@@ -53,11 +53,8 @@ from _flight import machine
 from scipy.optimize import least_squares
 
 from groundstation.missions import Mission, mission_from_mapping
-from groundstation.runtime.autopilot_sitl import (
-    AutopilotFleet,
-    PrivateNetwork,
-    parse_parameters,
-)
+from groundstation.runtime.autopilot_sitl import AutopilotFleet, PrivateNetwork
+from groundstation.safety.preflight import parse_parameter_items
 
 ROOT = Path(__file__).resolve().parents[1]
 T_S = 0.1  # the station's control period
@@ -612,7 +609,7 @@ def main() -> None:
         with PrivateNetwork() as net:
             argv = [*net.prefix, sys.executable, __file__, "--inside", *sys.argv[1:]]
             sys.exit(subprocess.run(argv, check=False).returncode)
-    parameters = parse_parameters(args.param)
+    parameters = parse_parameter_items(args.param)
     results = {}
     with tempfile.TemporaryDirectory(prefix="dynamics-") as tmp:
         for autopilot in args.autopilot:

@@ -34,6 +34,7 @@ from collections.abc import Callable, Sequence
 
 from groundstation.errors import ConfigError
 from groundstation.geodesy import DEFAULT_WORLD_ORIGIN, GeodesyError, GeodeticPoint
+from groundstation.safety.preflight import parse_parameter_items
 from sim.mavlink_vehicle import (
     ARGUMENTS_SOURCE,
     AUTOPILOTS,
@@ -109,25 +110,6 @@ def parse_place(text: str, key: str) -> GeodeticPoint:
         return GeodeticPoint(lat, lon, alt)
     except (ValueError, GeodesyError) as e:
         raise ConfigError(ARGUMENTS_SOURCE, key, f"expected 'lat,lon,alt', got {text!r}") from e
-
-
-def parse_parameters(items: Sequence[str]) -> tuple[tuple[str, float], ...]:
-    """``NAME=VALUE`` items of ``--param`` as (name, value) pairs, in order.
-
-    Raises:
-        ConfigError: An item that is not ``NAME=number`` (key ``param``).
-    """
-    out: list[tuple[str, float]] = []
-    for item in items:
-        name, sep, value = item.partition("=")
-        try:
-            number = float(value)
-        except ValueError:
-            number = math.nan
-        if not sep or not name or not math.isfinite(number):
-            raise ConfigError(ARGUMENTS_SOURCE, "param", f"expected NAME=VALUE, got {item!r}")
-        out.append((name, number))
-    return tuple(out)
 
 
 def parse_ekf_origins(items: Sequence[str]) -> dict[int, GeodeticPoint]:
@@ -308,7 +290,7 @@ def build_fleet(args: argparse.Namespace) -> SimFleet:
             origin_lon_deg=origin.longitude_deg,
             origin_alt_m=origin.altitude_amsl_m,
             ekf_origin=ekf_origins.get(args.first_sysid + i),
-            parameters=parse_parameters(args.param),
+            parameters=tuple(parse_parameter_items(args.param).items()),
         )
         for i, (north, east) in enumerate(positions)
     ]

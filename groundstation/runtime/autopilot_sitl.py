@@ -83,6 +83,7 @@ from groundstation.geodesy import (
 )
 from groundstation.missions import Mission, resolve_mission
 from groundstation.runtime.sitl import SimProcess, SitlError
+from groundstation.safety.preflight import parse_parameter_items
 
 Autopilot = Literal["ardupilot", "px4"]
 AUTOPILOTS: tuple[Autopilot, ...] = ("ardupilot", "px4")
@@ -1898,25 +1899,6 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def parse_parameters(items: Sequence[str]) -> dict[str, float]:
-    """``NAME=VALUE`` strings as a mapping.
-
-    Raises:
-        ConfigError: A malformed item.
-    """
-    out: dict[str, float] = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        try:
-            number = float(value)
-        except ValueError:
-            number = math.nan
-        if not sep or not re.fullmatch(r"[A-Z][A-Z0-9_]{0,15}", name) or not math.isfinite(number):
-            raise ConfigError("<arguments>", "param", f"expected NAME=VALUE, got {item!r}")
-        out[name] = number
-    return out
-
-
 def mission_autopilot(mission: Mission) -> Autopilot:
     """The one autopilot that every vehicle of ``mission`` names.
 
@@ -1943,7 +1925,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         mission = resolve_mission(args.mission)
         autopilot = args.autopilot or mission_autopilot(mission)
-        parameters = parse_parameters(args.param)
+        parameters = parse_parameter_items(args.param)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -300,6 +300,8 @@ class _Vehicle:
     vid: str
     bridge: VehicleBridge
     commands: concurrent.futures.ThreadPoolExecutor
+    inputs: InputHistory  # the accelerations sent to it, for the prediction (.delay)
+    velocity_lead: float  # where in the step its velocity target lies (_flock_setpoint)
     status: Status = Status.IDLE
     took_off: bool = False
     handled: Action = Action.NONE
@@ -325,8 +327,6 @@ class _Vehicle:
     disobeying: bool = False  # it left the mode that obeys setpoints while steered
     lost_control: str = ""  # why it did not obey (for the summary)
     flock_cycles: int = 0  # control cycles under flock control in GUIDED
-    inputs: InputHistory = field(default_factory=lambda: InputHistory(0.0))  # sent, for (delay)
-    velocity_lead: float = 0.5  # where in the step its velocity target is (_flock_setpoint)
 
 
 class Station:
@@ -387,12 +387,11 @@ class Station:
                 concurrent.futures.ThreadPoolExecutor(
                     1, thread_name_prefix=f"cmd-{spec.vehicle_id}"
                 ),
+                InputHistory(spec.response_delay_s),
+                velocity_lead(spec),
             )
             for i, spec in enumerate(mission.vehicles)
         ]
-        for v, spec in zip(self._vehicles, mission.vehicles, strict=True):
-            v.inputs = InputHistory(spec.response_delay_s)
-            v.velocity_lead = velocity_lead(spec)
         self._by_id = {v.vid: v for v in self._vehicles}
         self.supervisor = SafetySupervisor(
             mission.interlocks, mission.fence, [v.vid for v in self._vehicles]

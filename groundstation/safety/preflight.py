@@ -32,11 +32,32 @@ import numpy as np
 
 from bridges.base import BridgeError, SigningSetup
 from groundstation.control.params import FlockParams
+from groundstation.errors import ConfigError
 
 Autopilot = Literal["ardupilot", "px4"]
 GRAVITY_MPS2 = 9.80665
 PARAMETER_NAME = re.compile(r"^[A-Z0-9_]{1,16}$")
 """A parameter name as both stacks spell them: 1-16 of A-Z, 0-9 and _."""
+
+
+def parse_parameter_items(items: Sequence[str]) -> dict[str, float]:
+    """``NAME=VALUE`` strings (a ``--param`` option) as a mapping, in order.
+
+    Raises:
+        ConfigError: An item that is not ``NAME=number`` with a name as
+            :data:`PARAMETER_NAME` (key ``param``).
+    """
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not sep or not PARAMETER_NAME.match(name) or not math.isfinite(number):
+            raise ConfigError("<arguments>", "param", f"expected NAME=VALUE, got {item!r}")
+        out[name] = number
+    return out
 
 
 def _f32(value: float) -> float:
@@ -632,6 +653,7 @@ __all__ = [
     "check_parameters",
     "flock_warnings",
     "parameters_to_read",
+    "parse_parameter_items",
     "preflight_report",
     "read_report",
     "report_lines",
