@@ -309,6 +309,8 @@ class ExperimentRig:
                 ARGUMENTS_SOURCE, "obstacle.name", f"{obstacle.name!r} is also a crazyflie"
             )
         self._clock = clock
+        self._closest_lock = threading.Lock()
+        self._closest: tuple[float, tuple[str, str] | None] = (math.inf, None)
         self.crazyflies = CrazyflieSimServer(crazyflies, base_port=base_port, seed=seed)
         self.obstacle = None if obstacle is None else MovingObstacle(obstacle, clock)
         self.mocap = SimMocapServer(
@@ -326,11 +328,30 @@ class ExperimentRig:
 
         def sample() -> Mapping[str, BodySample]:
             bodies = dict(vehicles())
+            self._track_closest()
             if obstacle is not None:
                 bodies[obstacle.name] = obstacle.sample()
             return bodies
 
         return sample
+
+    def _track_closest(self) -> None:
+        """The closest two airborne Crazyflies have come, in truth (not as the mocap
+        or the station saw them), at every mocap frame: what a flight test holds the
+        flock's separation to."""
+        flying = [s for s in self.crazyflies.states() if s.flying]
+        for i, a in enumerate(flying):
+            for b in flying[i + 1 :]:
+                d = math.dist(a.position_m, b.position_m)
+                with self._closest_lock:
+                    if d < self._closest[0]:
+                        self._closest = (d, (a.name, b.name))
+
+    def closest(self) -> tuple[float, tuple[str, str] | None]:
+        """The smallest true distance between two airborne Crazyflies so far (m), and
+        which two (inf and None before two have flown)."""
+        with self._closest_lock:
+            return self._closest
 
     @property
     def body_names(self) -> tuple[str, ...]:
@@ -393,7 +414,9 @@ def state_json(rig: ExperimentRig) -> str:
     ``crashed``, ``battery_v``, ``link_cut``, ``counts``, ...) plus ``uri`` and
     ``landed`` (not flying); the obstacle is an :class:`ObstacleState`; the mocap has
     ``port``, ``rate_hz``, ``latency_s``, ``paused``, ``subscribers`` (how many) and
-    ``counts`` (:class:`~sim.mocap.MocapCounts`). ``time_s`` is the rig's clock.
+    ``counts`` (:class:`~sim.mocap.MocapCounts`); ``closest`` is the smallest true
+    distance between two airborne Crazyflies so far (``distance_m``, null before two
+    flew) and their names (``pair``). ``time_s`` is the rig's clock.
     """
     uris = dict(zip(rig.crazyflies.names, rig.crazyflies.uris, strict=True))
     crazyflies = []
@@ -403,9 +426,11 @@ def state_json(rig: ExperimentRig) -> str:
         entry["landed"] = not s.flying
         crazyflies.append(entry)
     mocap = rig.mocap.state()
+    closest_m, pair = rig.closest()
     payload = {
         "time_s": rig.now(),
         "crazyflies": crazyflies,
+        "closest": {"distance_m": closest_m if math.isfinite(closest_m) else None, "pair": pair},
         "obstacle": None if rig.obstacle is None else rig.obstacle.state().as_dict(),
         "mocap": {
             "port": mocap.port,

@@ -80,3 +80,16 @@ class InputHistory:
             p = p + v * dt + 0.5 * a * dt * dt
             v = v + a * dt
         return p, v
+
+    def coast(
+        self, position_m: FloatArray, velocity_mps: FloatArray, t_pose: float, now: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """The best guess of the state of a vehicle the station no longer measures (its
+        pose lost or old): the state at ``t_pose`` moved on through the accelerations
+        sent since, up to the moment the last of them took hold (or ``now``, if that
+        is sooner). What the vehicle does after that is its own (a failsafe, a landing),
+        so the guess stops there."""
+        if not self._sent:
+            return np.array(position_m, dtype=float), np.array(velocity_mps, dtype=float)
+        t_end = min(now, self._sent[-1][0] + self.delay_s)
+        return self.predict(position_m, velocity_mps, t_pose, t_end)

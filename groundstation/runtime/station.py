@@ -1294,9 +1294,12 @@ class Station:
                 )
             elif self._airborne(v) and v.last_pose is not None:
                 # Not under flock control but in the air: an obstacle for the others.
-                # Braking or lost: it ends (and is held) at its stopping point.
-                here = v.stop.end_m if v.stop is not None else self._stopping_point(v.last_pose)
-                obstacles.append(Obstacle(here, np.zeros(2), r_uncontrolled))
+                # Braking or lost: it ends (and is held) at its stopping point, braking
+                # from where the inputs it was sent carried it after its last pose.
+                if v.stop is not None:
+                    obstacles.append(Obstacle(v.stop.end_m, np.zeros(2), r_uncontrolled))
+                else:
+                    obstacles.append(self._lost_obstacle(v, now, r_uncontrolled))
         self._hold_overridden(views)
         if not states:
             return
@@ -1420,13 +1423,23 @@ class Station:
             if pose is not None and pose_finite(pose):
                 self._send(v, self._hover(v, pose), None)
 
-    def _stopping_point(self, pose: Pose) -> FloatArray:
-        """Where braking at ū from the measured velocity ends (xy): the guess for a
-        vehicle that stops on its own (a lost link: its autopilot's failsafe)."""
-        vel = pose.velocity_enu_mps[:2]
-        return pose.position_enu_m[:2] + vel * (
-            float(np.linalg.norm(vel)) / (2.0 * self.mission.flock.max_accel_mps2)
+    def _lost_obstacle(self, v: _Vehicle, now: float, radius_m: float) -> Obstacle:
+        """Where a vehicle the station neither measures nor steers stops, as an obstacle.
+
+        Its last pose moved on through the inputs sent since (they went on while its
+        pose aged towards ``pose_timeout_s``) gives where it was when it left the flock.
+        From there it stops on its own: at once (a landing holds where it begins) or
+        braking at ū (a failsafe that brakes as gently as the flock may). The obstacle
+        covers both ends: centred between them, widened by half their distance.
+        """
+        last = v.last_pose
+        assert last is not None
+        p, vel = v.inputs.coast(
+            last.position_enu_m[:2], last.velocity_enu_mps[:2], last.time_s, now
         )
+        braked = p + vel * (float(np.linalg.norm(vel)) / (2.0 * self.mission.flock.max_accel_mps2))
+        half = 0.5 * float(np.linalg.norm(braked - p))
+        return Obstacle(0.5 * (p + braked), np.zeros(2), radius_m + half)
 
     def _stop_setpoint(self, v: _Vehicle, pose: Pose, stop: StopProfile, now: float) -> Setpoint:
         """The stop's velocity and deceleration, with feedback onto its position."""

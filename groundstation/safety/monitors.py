@@ -139,7 +139,8 @@ class InterlockConfig:
         battery_low_fraction: Below this remaining charge, ``battery_low``.
         battery_critical_fraction: Below this, ``battery_critical`` (< low).
         min_separation_m: Measured distance between two airborne vehicles below which
-            both get the ``separation`` action.
+            both get the ``separation`` action (poses no older than ``pose_timeout_s``:
+            an older one is where a lost vehicle was, not where it is).
         controller_timeout_s: No controller result for longer than this is a failure.
         infeasible_limit: This many consecutive fallback/infeasible steps is a failure.
         fence_lookahead_s: The predicted position p + v·lookahead must stay inside the
@@ -413,7 +414,8 @@ class SafetySupervisor:
         link (the runtime has no telemetry for it). Flying vehicles are checked for
         link, pose, geofence (on p + v·lookahead), separation, controller and battery;
         the others for link and battery only. Separation is checked between every pair
-        of airborne vehicles (flying, or armed and not landed) with a finite pose.
+        of airborne vehicles (flying, or armed and not landed) with a finite pose no
+        older than ``pose_timeout_s``.
 
         Args:
             now_s: Station monotonic time, s.
@@ -444,7 +446,7 @@ class SafetySupervisor:
                 self._disobeying_since.pop(vehicle_id, None)
             for found_condition in self._vehicle_conditions(now_s, vehicle_id, maybe_view):
                 found[vehicle_id][found_condition.kind] = found_condition
-        for vehicle_id, found_condition in self._separation_conditions(views):
+        for vehicle_id, found_condition in self._separation_conditions(now_s, views):
             found[vehicle_id][found_condition.kind] = found_condition
 
         new: list[InterlockEvent] = []
@@ -614,7 +616,7 @@ class SafetySupervisor:
         return problems
 
     def _separation_conditions(
-        self, views: Mapping[str, VehicleView]
+        self, now_s: float, views: Mapping[str, VehicleView]
     ) -> list[tuple[str, _Condition]]:
         cfg = self._config
         ids: list[str] = []
@@ -625,7 +627,12 @@ class SafetySupervisor:
                 continue
             tel = view.telemetry
             airborne = view.flying or (tel.armed and not tel.landed)
-            if airborne and tel.pose is not None and pose_finite(tel.pose):
+            if (
+                airborne
+                and tel.pose is not None
+                and pose_finite(tel.pose)
+                and now_s - tel.pose.time_s <= cfg.pose_timeout_s
+            ):
                 ids.append(vehicle_id)
                 positions.append(tel.pose.position_enu_m)
         out = []

@@ -52,6 +52,6 @@ def test_the_experiment_keeps_the_floor_with_a_cpu_hog_beside_the_station() -> N
     mission = experiment(flock_s=15.0)
     with cpu_hog():
         summary, state = fly_experiment(mission)
-    _min_distances(summary)
+    _min_distances(summary, state)
     for cf in state["crazyflies"]:
         assert cf["landed"] and not cf["armed"], cf

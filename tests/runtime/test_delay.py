@@ -62,3 +62,17 @@ def test_bad_delays_and_out_of_order_inputs_are_refused() -> None:
     h.record(1.0, np.zeros(2))
     with pytest.raises(ValueError, match="time order"):
         h.record(0.5, np.zeros(2))
+
+
+def test_a_vehicle_no_longer_measured_coasts_until_its_last_input_took_hold() -> None:
+    h = InputHistory(0.2)
+    p0, v0 = np.array([0.0, 0.0]), np.array([0.2, 0.0])
+    assert np.allclose(h.coast(p0, v0, 1.0, 5.0)[0], p0)  # nothing sent: where it was seen
+    h.record(1.0, np.array([0.0, 0.5]))
+    h.record(1.1, np.array([0.0, 0.0]))  # the last input: acts from 1.3 on
+    p, v = h.coast(p0, v0, 1.0, 9.0)  # long after: it stops at 1.3, not at 9
+    ref_p, ref_v = h.predict(p0, v0, 1.0, 1.3)
+    assert np.allclose(p, ref_p) and np.allclose(v, ref_v)
+    assert np.allclose(v, [0.2, 0.05])  # 0.1 s of 0.5 m/s², from 1.2 to 1.3
+    p, _ = h.coast(p0, v0, 1.0, 1.25)  # sooner than that: up to now
+    assert np.allclose(p, h.predict(p0, v0, 1.0, 1.25)[0])

@@ -89,11 +89,15 @@ def fly_experiment(
     return out[0], state
 
 
-def _min_distances(summary: FlightSummary) -> None:
+def _min_distances(summary: FlightSummary, state: dict[str, Any]) -> None:
     r_n = 0.25
     assert summary.separation_violations == 0
     assert summary.min_separation_m >= r_n - 0.1  # r_n − α of (14), α = 0.1 m here
     assert summary.min_obstacle_distance_m >= r_n - 0.1
+    # In truth too, between every two airborne Crazyflies, flocking or not (a lost
+    # one the station no longer measures included).
+    closest = state["closest"]
+    assert closest["distance_m"] >= r_n - 0.1, closest
 
 
 def test_the_experiment_flies_and_its_log_gives_figs_11_to_14(tmp_path: Path) -> None:
@@ -103,7 +107,7 @@ def test_the_experiment_flies_and_its_log_gives_figs_11_to_14(tmp_path: Path) ->
     assert all(v.took_off for v in summary.vehicles)
     for cf in state["crazyflies"]:
         assert cf["landed"] and not cf["armed"], cf
-    _min_distances(summary)
+    _min_distances(summary, state)
     ob = state["obstacle"]
     assert ob["moving"] and ob["position_m"][0] < 4.5 - 1.0  # it flew head-on through
     log = read_flight_log(tmp_path / "experiment.mcap")
@@ -124,7 +128,7 @@ def _cf(state: dict[str, Any], name: str) -> dict[str, Any]:
 
 
 def _others_fine(summary: FlightSummary, state: dict[str, Any], faulty: str) -> None:
-    _min_distances(summary)
+    _min_distances(summary, state)
     for v in summary.vehicles:
         if v.vehicle_id != faulty:
             events = [(e.vehicle_id, e.kind, e.detail) for e in summary.events]

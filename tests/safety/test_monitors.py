@@ -270,6 +270,18 @@ def test_separation_counts_airborne_vehicles_that_left_flock_control() -> None:
     assert supervisor().evaluate(NOW, parked) == []
 
 
+def test_separation_leaves_out_a_pose_older_than_the_pose_timeout() -> None:
+    # v2's last pose is where it was, not where it is: it is in pose loss (its own
+    # interlock), and a mate flying through the spot it left is no separation event
+    # (braking for one carries the mate on, towards where v2 really went).
+    stale = view("v2", position=(0.3, 0.0, 1.5), pose_age_s=CFG.pose_timeout_s + EPS)
+    events = supervisor().evaluate(NOW, healthy(v2=stale))
+    assert kinds(events) == [("v2", "pose_loss")]
+    # At the timeout itself it still counts.
+    aging = view("v2", position=(0.3, 0.0, 1.5), pose_age_s=CFG.pose_timeout_s)
+    assert ("v1", "separation") in kinds(supervisor().evaluate(NOW, healthy(v2=aging)))
+
+
 def test_detail_strings_carry_numbers_and_units() -> None:
     sup = supervisor()
     events = sup.evaluate(
