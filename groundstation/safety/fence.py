@@ -88,6 +88,12 @@ def _check_simple(vertices: list[Point]) -> None:
         raise ValueError(f"geofence polygon is degenerate: area {area:.3g} m²")
 
 
+ON_BOUNDARY_M = 1e-12
+"""A point this close to a wall is on it (the boundary is inside): a picometre, far
+below any position a vehicle reports and above the rounding of the distance to a wall
+of a fence within kilometres of the world origin."""
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class Geofence:
     """Where the flock may be: a simple polygon in the xy plane between two altitudes.
@@ -184,6 +190,10 @@ class Geofence:
         with np.errstate(divide="ignore", invalid="ignore"):
             x_cross = a[:, 0] + (y - ay) * ab[:, 0] / (by - ay)
         inside = bool(np.count_nonzero(straddles & (x_cross > x)) % 2)
+        if distance <= ON_BOUNDARY_M:
+            # On a wall to rounding (the projection onto it is off by a few ulps): the
+            # boundary belongs to the fence, whichever side the crossing count saw.
+            return 0.0
         return distance if inside else -distance
 
     def distance_inside_m(self, position_enu_m: Sequence[float] | FloatArray) -> float:

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from groundstation.safety.fence import Geofence
@@ -47,6 +47,7 @@ def _box3(lo2: np.ndarray, hi2: np.ndarray, alt: tuple[float, float]) -> tuple[n
 
 @settings(max_examples=200, deadline=None)
 @given(u=st.tuples(*(st.floats(0.0, 1.0),) * 3))
+@example(u=(1.0, 0.7711754509823461, 0.0))  # on a wall; its projection is off by ulps
 def test_a_point_inside_a_box_is_contained(u: tuple[float, float, float]) -> None:
     lo, hi = _box3(BOX_LO, BOX_HI, (0.5, 4.0))
     p = lo + np.array(u) * (hi - lo)
