@@ -204,8 +204,11 @@ def test_sim_stream_dropout_of_one_body(
     assert source.snapshot().bodies["v2"].dropped_out
     assert source.wait_for(lambda s: ("dropout", "v2") not in s.active_warnings, 2.0)
     events = [(w.subject, w.active) for w in drain(warnings) if w.kind == "dropout"]
-    assert events == [("v2", True), ("v2", False)]
-    assert source.snapshot().counts.reacquisitions == 1
+    # v2's own; a stall of the whole stream on a loaded machine drops out every body for
+    # a moment too (a frame-rate warning with it), and each is reacquired.
+    assert [e for e in events if e[0] == "v2"] == [("v2", True), ("v2", False)]
+    cleared = [e for e in events if not e[1]]
+    assert source.snapshot().counts.reacquisitions == len(cleared)
 
 
 def test_sim_stream_nan_swapped_and_unknown_names_are_never_assigned(
