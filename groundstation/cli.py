@@ -423,8 +423,8 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
-    from groundstation.montecarlo import RunSummary, monte_carlo, paper_cases, write_summary
     from groundstation.plots import plot_monte_carlo
+    from sim.montecarlo import RunSummary, monte_carlo, paper_cases, write_summary
     from sim.scenario import resolve_scenario, with_overrides
 
     out = _console()

@@ -1,7 +1,8 @@
 """Strict TOML configuration: typed accessors that name the file and the dotted key.
 
 Shared by scenario files (``sim.scenario``) and mission files
-(``groundstation.missions``): every accessor raises
+(``groundstation.missions``), with the ``[flock]`` and ``[admm]`` tables both have
+(:func:`parse_flock_params`, :func:`parse_admm_params`): every accessor raises
 :class:`~groundstation.errors.ConfigError` with the source, the dotted key and what is
 wrong, so a broken file never silently becomes the defaults.
 """
@@ -18,10 +19,14 @@ from typing import Any
 
 import numpy as np
 
+from groundstation.control.params import SEPARATION_MODES, STOP_RULES, AdmmParams, FlockParams
 from groundstation.errors import ConfigError
 
 Rule = tuple[Callable[[Any], bool], str]
 """A check on a parsed value and the reason given when it fails."""
+
+TIGHTENINGS = ("none", "lemma1")
+"""Values of ``admm.tightening``."""
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -164,3 +169,50 @@ class TomlParser:
             raise self.fail(key, "must list at least one vehicle")
         rows = [self.vector(row, dim, f"{key}[{i}]") for i, row in enumerate(value)]
         return np.stack(rows)
+
+
+# Per-field rules of FlockParams/AdmmParams: (predicate, reason when it fails).
+
+_FLOCK_RULES: dict[str, Rule] = {
+    "dim": (lambda v: v in (2, 3), "must be 2 or 3"),
+    "sample_time_s": (lambda v: v > 0.0, "must be > 0"),
+    "horizon": (lambda v: v >= 2, "must be >= 2"),
+    "max_speed_mps": (lambda v: v > 0.0, "must be > 0"),
+    "max_accel_mps2": (lambda v: v > 0.0, "must be > 0"),
+    "r_sep_m": (lambda v: v > 0.0, "must be > 0"),
+    "r_comm_m": (lambda v: v > 0.0, "must be > 0"),
+    "r_obs_m": (lambda v: v > 0.0, "must be > 0"),
+    "q_position": (lambda v: v >= 0.0, "must be >= 0"),
+    "q_velocity": (lambda v: v >= 0.0, "must be >= 0"),
+    "r_input": (lambda v: v > 0.0, "must be > 0 (R must be positive definite)"),
+    "polygon_sides": (lambda v: v >= 4, "must be >= 4"),
+}
+_ADMM_RULES: dict[str, Rule] = {
+    "rho": (lambda v: v > 0.0, "must be > 0"),
+    "max_iterations": (lambda v: v >= 1, "must be >= 1"),
+    "epsilon": (lambda v: v > 0.0, "must be > 0"),
+    "tightening": (lambda v: v in TIGHTENINGS, f"must be one of {', '.join(TIGHTENINGS)}"),
+    "margin_m": (lambda v: v >= 0.0, "must be >= 0"),
+    "separation": (
+        lambda v: v in SEPARATION_MODES,
+        f"must be one of {', '.join(SEPARATION_MODES)}",
+    ),
+    "stop": (lambda v: v in STOP_RULES, f"must be one of {', '.join(STOP_RULES)}"),
+}
+
+
+def parse_flock_params(p: TomlParser, raw: object) -> FlockParams:
+    """[flock] table → :class:`FlockParams` (also used by mission files)."""
+    values = dataclass_values(p, raw, FlockParams, "flock", _FLOCK_RULES)
+    if values["r_comm_m"] <= values["r_sep_m"]:
+        raise ConfigError(
+            p.source,
+            "flock.r_comm_m",
+            f"must exceed flock.r_sep_m = {values['r_sep_m']:g}, got {values['r_comm_m']:g}",
+        )
+    return FlockParams(**values)
+
+
+def parse_admm_params(p: TomlParser, raw: object) -> AdmmParams:
+    """[admm] table → :class:`AdmmParams` (also used by mission files)."""
+    return AdmmParams(**dataclass_values(p, raw, AdmmParams, "admm", _ADMM_RULES))

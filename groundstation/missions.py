@@ -75,7 +75,15 @@ from typing import Any
 import numpy as np
 
 from bridges.base import FloatArray
-from groundstation.config import TomlParser, dataclass_values, kind_of, parse_toml, read_toml
+from groundstation.config import (
+    TomlParser,
+    dataclass_values,
+    kind_of,
+    parse_admm_params,
+    parse_flock_params,
+    parse_toml,
+    read_toml,
+)
 from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.control.types import Obstacle, Reference, frozen_array
 from groundstation.errors import ConfigError
@@ -84,7 +92,6 @@ from groundstation.safety.choke import VehicleLimits
 from groundstation.safety.fence import Geofence
 from groundstation.safety.monitors import KINDS, Action, InterlockConfig
 from groundstation.safety.preflight import PARAMETER_NAME, ParameterRequirements, ParameterRule
-from sim.scenario import parse_admm_params, parse_flock_params
 
 ACTIONS = ("connect", "prearm", "arm", "takeoff", "flock", "land")
 BRIDGES = ("mavlink", "crazyflie")

@@ -31,16 +31,14 @@ from typing import Any
 
 import numpy as np
 
-from groundstation.config import Rule as _Rule
 from groundstation.config import TomlParser as _Parser
-from groundstation.config import dataclass_values, parse_toml
 from groundstation.config import kind_of as _kind
-from groundstation.control.params import SEPARATION_MODES, STOP_RULES, AdmmParams, FlockParams
+from groundstation.config import parse_admm_params, parse_flock_params, parse_toml
+from groundstation.control.params import AdmmParams, FlockParams
 from groundstation.control.types import FlockState, Obstacle, Reference
 from groundstation.errors import ConfigError
 
 ARGUMENTS_SOURCE = "<arguments>"
-TIGHTENINGS = ("none", "lemma1")
 
 # Rejection sampling of random vehicles: candidates drawn per vehicle, and full
 # restarts after a dead end, before giving up with a ConfigError.
@@ -331,53 +329,6 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str) -> Scenario:
         source=source,
         _raw=copy.deepcopy(dict(data)),
     )
-
-
-# Per-field rules of FlockParams/AdmmParams: (predicate, reason when it fails).
-
-_FLOCK_RULES: dict[str, _Rule] = {
-    "dim": (lambda v: v in (2, 3), "must be 2 or 3"),
-    "sample_time_s": (lambda v: v > 0.0, "must be > 0"),
-    "horizon": (lambda v: v >= 2, "must be >= 2"),
-    "max_speed_mps": (lambda v: v > 0.0, "must be > 0"),
-    "max_accel_mps2": (lambda v: v > 0.0, "must be > 0"),
-    "r_sep_m": (lambda v: v > 0.0, "must be > 0"),
-    "r_comm_m": (lambda v: v > 0.0, "must be > 0"),
-    "r_obs_m": (lambda v: v > 0.0, "must be > 0"),
-    "q_position": (lambda v: v >= 0.0, "must be >= 0"),
-    "q_velocity": (lambda v: v >= 0.0, "must be >= 0"),
-    "r_input": (lambda v: v > 0.0, "must be > 0 (R must be positive definite)"),
-    "polygon_sides": (lambda v: v >= 4, "must be >= 4"),
-}
-_ADMM_RULES: dict[str, _Rule] = {
-    "rho": (lambda v: v > 0.0, "must be > 0"),
-    "max_iterations": (lambda v: v >= 1, "must be >= 1"),
-    "epsilon": (lambda v: v > 0.0, "must be > 0"),
-    "tightening": (lambda v: v in TIGHTENINGS, f"must be one of {', '.join(TIGHTENINGS)}"),
-    "margin_m": (lambda v: v >= 0.0, "must be >= 0"),
-    "separation": (
-        lambda v: v in SEPARATION_MODES,
-        f"must be one of {', '.join(SEPARATION_MODES)}",
-    ),
-    "stop": (lambda v: v in STOP_RULES, f"must be one of {', '.join(STOP_RULES)}"),
-}
-
-
-def parse_flock_params(p: _Parser, raw: object) -> FlockParams:
-    """[flock] table → :class:`FlockParams` (also used by mission files)."""
-    values = dataclass_values(p, raw, FlockParams, "flock", _FLOCK_RULES)
-    if values["r_comm_m"] <= values["r_sep_m"]:
-        raise ConfigError(
-            p.source,
-            "flock.r_comm_m",
-            f"must exceed flock.r_sep_m = {values['r_sep_m']:g}, got {values['r_comm_m']:g}",
-        )
-    return FlockParams(**values)
-
-
-def parse_admm_params(p: _Parser, raw: object) -> AdmmParams:
-    """[admm] table → :class:`AdmmParams` (also used by mission files)."""
-    return AdmmParams(**dataclass_values(p, raw, AdmmParams, "admm", _ADMM_RULES))
 
 
 def _obstacles(p: _Parser, raw: object, flock: FlockParams) -> tuple[Obstacle, ...]:

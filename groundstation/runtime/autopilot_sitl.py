@@ -82,7 +82,7 @@ from groundstation.geodesy import (
     geodetic_to_enu,
 )
 from groundstation.missions import Mission, resolve_mission
-from groundstation.runtime.sitl import SimProcess, SitlError
+from groundstation.runtime.sitl import SimProcess, SitlError, mission_parameters, start_simulation
 from groundstation.safety.preflight import parse_parameter_items
 
 Autopilot = Literal["ardupilot", "px4"]
@@ -325,26 +325,6 @@ def fleet_plan(mission: Mission, autopilot: Autopilot) -> tuple[InstancePlan, ..
         home = enu_to_geodetic([east, north, 0.0], origin)
         plans.append(InstancePlan(v.vehicle_id, i, v.sysid, port, home))
     return tuple(plans)
-
-
-def mission_parameters(mission: Mission, autopilot: Autopilot) -> dict[str, float]:
-    """Parameter values that meet the mission's ``[parameters.<autopilot>]`` rules: each
-    SITL vehicle started for a mission is configured as the mission requires, as an
-    operator would have configured a real one. A rule's exact value; the first of
-    ``one_of``; the middle of two bounds, else the one bound given."""
-    out: dict[str, float] = {}
-    for rule in mission.parameters.for_autopilot(autopilot):
-        if rule.equals is not None:
-            out[rule.name] = rule.equals
-        elif rule.one_of:
-            out[rule.name] = rule.one_of[0]
-        elif rule.minimum is not None and rule.maximum is not None:
-            out[rule.name] = 0.5 * (rule.minimum + rule.maximum)
-        elif rule.minimum is not None:
-            out[rule.name] = rule.minimum
-        elif rule.maximum is not None:
-            out[rule.name] = rule.maximum
-    return out
 
 
 # --------------------------------------------------------------------------- ports
@@ -1371,7 +1351,7 @@ class AutopilotFleet:
             temporary directory when None). Reused directories are wiped per vehicle.
         parameters: Autopilot parameters set at boot, by name (ArduCopter: a defaults
             file after copter.parm; PX4: ``PX4_PARAM_*``), over those the mission
-            requires (:func:`mission_parameters`).
+            requires (:func:`~groundstation.runtime.sitl.mission_parameters`).
         fast_boot: ArduCopter only: boot at ``ARDUPILOT_FAST_SPEEDUP`` until the EKF
             uses GPS, then run at speed 1 (for tests; a benchmark of readiness boots
             at 1).
@@ -2069,8 +2049,6 @@ def start_sitl(mission: Mission, kind: str, extra_args: Sequence[str] = ()) -> S
         ConfigError: A mission it cannot stand in for, or an unknown ``kind``.
         AutopilotNotFound: No SITL build of that autopilot.
     """
-    from groundstation.runtime.sitl import start_simulation
-
     if kind == "sim":
         return start_simulation(mission, extra_args=extra_args)
     if kind not in AUTOPILOTS:
@@ -2196,7 +2174,6 @@ __all__ = [
     "fleet_plan",
     "main",
     "mission_autopilot",
-    "mission_parameters",
     "private_network_missing",
     "read_positions",
     "read_reports",

@@ -2,7 +2,7 @@
 
 In one interpreter the controller threads take turns on one lock, so the local problems
 of a flock are solved one after another however many CPUs there are (DAQP releases the
-lock, but most of a step is Python around it). :class:`~groundstation.runtime.workers.
+lock, but most of a step is Python around it). :class:`~groundstation.runtime.threaded.
 ThreadedDmpc` can place some of its workers in child processes, one per CPU: each child
 runs the same :class:`~groundstation.runtime.workers.ControllerWorker` threads with
 their own mailboxes, and the mailboxes of vehicles in another process are ends of a
@@ -32,6 +32,8 @@ from pathlib import Path
 from typing import Any
 
 from groundstation.control.params import AdmmParams, FlockParams
+from groundstation.runtime.transport import Inbox, Mailbox, QueueTransport, RemoteInbox
+from groundstation.runtime.workers import ControllerWorker, Shutdown, default_controllers
 
 COORDINATOR = -1
 """Destination of messages for the coordinator (residual reports, results)."""
@@ -43,16 +45,8 @@ _BATCH = -4
 """Destination of a list of ``(destination, message)`` sent in one write."""
 
 
-class PipeInbox:
+class PipeInbox(RemoteInbox):
     """The inbox of ``destination`` in another process: ``put`` sends it down the pipe."""
-
-    def __init__(self, link: PipeLink, destination: int) -> None:
-        self.link = link
-        self.destination = destination
-
-    def put(self, message: object) -> None:
-        """Send ``message``; dropped if the other process is gone."""
-        self.link.send(self.destination, message)
 
 
 class PipeLink:
@@ -119,9 +113,6 @@ class PipeLink:
 
 def _serve(link: PipeLink) -> None:
     """A controller process: the workers of the vehicles the station names."""
-    from groundstation.runtime.transport import Inbox, Mailbox, QueueTransport
-    from groundstation.runtime.workers import ControllerWorker, Shutdown, default_controllers
-
     got = link.receive()
     if got is None or got[0] != _INIT:
         return

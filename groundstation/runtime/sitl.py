@@ -388,16 +388,34 @@ def start_obstacle_with_flock(
     threading.Thread(target=go, name="obstacle-go", daemon=True).start()
 
 
+def mission_parameters(mission: Mission, autopilot: str) -> dict[str, float]:
+    """Parameter values that meet the mission's ``[parameters.<autopilot>]`` rules: each
+    SITL vehicle started for a mission is configured as the mission requires, as an
+    operator would have configured a real one. A rule's exact value; the first of
+    ``one_of``; the middle of two bounds, else the one bound given."""
+    out: dict[str, float] = {}
+    for rule in mission.parameters.for_autopilot(autopilot):
+        if rule.equals is not None:
+            out[rule.name] = rule.equals
+        elif rule.one_of:
+            out[rule.name] = rule.one_of[0]
+        elif rule.minimum is not None and rule.maximum is not None:
+            out[rule.name] = 0.5 * (rule.minimum + rule.maximum)
+        elif rule.minimum is not None:
+            out[rule.name] = rule.minimum
+        elif rule.maximum is not None:
+            out[rule.name] = rule.maximum
+    return out
+
+
 def _required(mission: Mission) -> dict[str, float]:
     """The parameter values the mission's ``[parameters.<autopilot>]`` require, for the
     autopilot its simulated MAVLink vehicles are (the first one's; one kind a fleet)."""
-    from groundstation.runtime.autopilot_sitl import mission_parameters
-
     kinds = {v.autopilot for v in mission.vehicles if v.bridge == "mavlink"}
     if len(kinds) != 1:
         return {}
     (kind,) = kinds
-    return mission_parameters(mission, kind)  # type: ignore[arg-type]
+    return mission_parameters(mission, kind)
 
 
 def start_simulation(mission: Mission, extra_args: Sequence[str] = ()) -> SimProcess:
@@ -414,6 +432,7 @@ __all__ = [
     "SitlLayout",
     "SitlProcess",
     "free_udp_ports",
+    "mission_parameters",
     "sitl_layout",
     "start_obstacle_with_flock",
     "start_simulation",

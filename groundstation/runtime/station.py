@@ -75,14 +75,8 @@ from groundstation.runtime.gap import TOPIC_COST_GAP, GapMonitor, cost_gap_paylo
 from groundstation.runtime.logsink import LogSink
 from groundstation.runtime.shards import controller_processes
 from groundstation.runtime.snapshot import StationSnapshot, VehicleSnapshot
-from groundstation.runtime.workers import (
-    ControllerFactory,
-    FlockStepResult,
-    ThreadedDmpc,
-    WorkerResult,
-    default_controllers,
-    processes_possible,
-)
+from groundstation.runtime.threaded import FlockStepResult, ThreadedDmpc, processes_possible
+from groundstation.runtime.workers import ControllerFactory, WorkerResult, default_controllers
 from groundstation.safety.choke import choke
 from groundstation.safety.monitors import (
     Action,

@@ -26,6 +26,30 @@ class Inbox(Protocol):
         """Deliver ``message`` (any thread); never blocks on the receiver."""
 
 
+class BatchLink(Protocol):
+    """A link to another process: one message, or several in one write."""
+
+    def send(self, destination: int, message: object) -> None:
+        """Send ``message`` for ``destination`` (dropped if the other end is gone)."""
+
+    def send_batch(self, batch: list[tuple[int, object]]) -> None:
+        """Send every ``(destination, message)`` of ``batch`` at once."""
+
+
+class RemoteInbox:
+    """The inbox of ``destination`` in another process, reached over ``link``
+    (:class:`~groundstation.runtime.shards.PipeInbox`): :func:`put_all` batches the
+    messages for one link into one write."""
+
+    def __init__(self, link: BatchLink, destination: int) -> None:
+        self.link = link
+        self.destination = destination
+
+    def put(self, message: object) -> None:
+        """Send ``message``; dropped if the other process is gone."""
+        self.link.send(self.destination, message)
+
+
 @dataclass(frozen=True, slots=True)
 class Departed:
     """Worker ``sender`` will send nothing more in step k (it failed)."""
@@ -118,15 +142,13 @@ def put_all(boxes: Mapping[int, Inbox], items: Iterable[tuple[int, object]]) -> 
     """Deliver each ``(receiver, message)`` to ``boxes[receiver]`` (dropped if none);
     the messages for one pipe to another process go as one write, before those for
     this process. Returns how many were delivered."""
-    from groundstation.runtime.shards import PipeInbox, PipeLink
-
-    batches: dict[int, tuple[PipeLink, list[tuple[int, object]]]] = {}
+    batches: dict[int, tuple[BatchLink, list[tuple[int, object]]]] = {}
     here: list[tuple[Inbox, object]] = []
     for receiver, message in items:
         box = boxes.get(receiver)
         if box is None:
             continue
-        if isinstance(box, PipeInbox):
+        if isinstance(box, RemoteInbox):
             batches.setdefault(id(box.link), (box.link, []))[1].append((box.destination, message))
         else:
             here.append((box, message))

@@ -16,12 +16,12 @@ from groundstation.geodesy import geodetic_to_enu
 from groundstation.missions import Mission, load_mission
 from groundstation.runtime.autopilot_sitl import (
     PrivateNetwork,
-    mission_parameters,
     read_positions,
     read_reports,
     reported_flight,
     world_origin,
 )
+from groundstation.runtime.sitl import mission_parameters
 from tests.autopilot.conftest import (
     SPEED_TOLERANCE_MPS,
     Fleet,

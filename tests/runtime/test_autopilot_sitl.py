@@ -29,10 +29,10 @@ from groundstation.runtime.autopilot_sitl import (
     _TcpRelay,
     find_autopilot,
     fleet_plan,
-    mission_parameters,
     private_network_missing,
     sitl_mission,
 )
+from groundstation.runtime.sitl import mission_parameters
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "ardupilot-3.toml"

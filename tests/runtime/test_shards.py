@@ -13,7 +13,7 @@ import pytest
 
 from groundstation.control.admm import LocalController
 from groundstation.runtime.shards import controller_processes
-from groundstation.runtime.workers import FlockStepResult, ThreadedDmpc
+from groundstation.runtime.threaded import FlockStepResult, ThreadedDmpc
 from sim.scenario import load_builtin
 from tests.runtime.conftest import controllers_as
 

@@ -14,7 +14,7 @@ from groundstation.control.dmpc import DmpcController
 from groundstation.control.graph import neighbour_sets
 from groundstation.control.problem import uncoordinated_obstacles
 from groundstation.control.types import FlockState
-from groundstation.runtime.workers import ThreadedDmpc
+from groundstation.runtime.threaded import ThreadedDmpc
 from sim.flock import step_flock
 from sim.scenario import load_builtin
 from tests.runtime.conftest import controllers_as
