@@ -381,6 +381,38 @@ def flight_outcome(summary: FlightSummary) -> str:
     return "completed"
 
 
+def _spread_ms(name: str, values: tuple[float, float, float], *, peak: bool = False) -> str:
+    """``name p50 a / p99 b [/ max c] ms``, or that there were none (never nan)."""
+    p50, p99, mx = values
+    if not all(math.isfinite(x) for x in values):
+        return f"{name}: none"
+    tail = f" / max {mx:.1f}" if peak else ""
+    return f"{name} p50 {p50:.1f} / p99 {p99:.1f}{tail} ms"
+
+
+def flight_caption(summary: FlightSummary) -> str:
+    """The figures under the flight table; a figure with nothing measured says so (a
+    flight that never reached its control cycles shows no nan or inf)."""
+    if math.isfinite(summary.min_separation_m):
+        separation = (
+            f"min separation {summary.min_separation_m:.2f} m "
+            f"(floor {summary.separation_floor_m:.2f}), "
+            f"{summary.separation_violations} violations"
+        )
+    else:
+        separation = (
+            f"min separation: no two vehicles flew together "
+            f"(floor {summary.separation_floor_m:.2f})"
+        )
+    return (
+        f"{summary.cycles} cycles, {summary.missed_deadlines} missed deadlines; "
+        f"{_spread_ms('lateness', summary.lateness_ms, peak=True)}; "
+        f"{_spread_ms('DMPC step', summary.compute_ms)}; "
+        f"{_spread_ms('pose→setpoint', summary.latency_ms)}; "
+        f"{separation}; {len(summary.events)} interlock events"
+    )
+
+
 def flight_table(summary: FlightSummary) -> Table:
     """The final summary of a flight as a table."""
     table = Table(title=escape(f"flight {summary.mission}: {flight_outcome(summary)}"))
@@ -400,26 +432,14 @@ def flight_table(summary: FlightSummary) -> Table:
             f"{1e3 * v.max_setpoint_gap_s:.0f}",
             str(v.late_plan_steps),
         )
-    p50, p99, mx = summary.lateness_ms
-    c50, c99, _ = summary.compute_ms
-    l50, l99, _ = summary.latency_ms
-    table.caption = (
-        f"{summary.cycles} cycles, {summary.missed_deadlines} missed deadlines; "
-        f"lateness p50 {p50:.1f} / p99 {p99:.1f} / max {mx:.1f} ms; "
-        f"DMPC step p50 {c50:.1f} / p99 {c99:.1f} ms; "
-        f"pose→setpoint p50 {l50:.1f} / p99 {l99:.1f} ms; "
-        f"min separation {summary.min_separation_m:.2f} m "
-        f"(floor {summary.separation_floor_m:.2f}), "
-        f"{summary.separation_violations} violations; {len(summary.events)} interlock events"
-    )
+    table.caption = flight_caption(summary)
     return table
 
 
 def _cmd_sitl(args: argparse.Namespace) -> int:
-    from sim.sitl import main as sitl_main
+    from sim.sitl import run
 
-    rest = list(args.sitl_args)
-    return int(sitl_main(rest[1:] if rest[:1] == ["--"] else rest))
+    return int(run(args))
 
 
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
@@ -583,12 +603,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", type=Path, default=None, help="write the flight as an MCAP file")
     p.set_defaults(func=_cmd_run)
 
+    from sim.sitl_cli import DESCRIPTION as sitl_description
+    from sim.sitl_cli import add_arguments as add_sitl_simulator_arguments
+
     p = sub.add_parser(
         "sitl",
-        help="simulated MAVLink vehicles: sitl --vehicles N [--base-port P] (see 'sitl --help')",
-        add_help=False,
+        help="simulated MAVLink vehicles: sitl --vehicles N [--base-port P]",
+        description=sitl_description,
     )
-    p.add_argument("sitl_args", nargs=argparse.REMAINDER)
+    add_sitl_simulator_arguments(p)
     p.set_defaults(func=_cmd_sitl)
 
     p = sub.add_parser("simulate", help="run a scenario in the double-integrator simulator")
@@ -657,10 +680,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     parser = build_parser()
     given = list(sys.argv[1:] if argv is None else argv)
-    if given[:1] == ["sitl"]:
-        # Every option after "sitl" is the simulator's own (argparse's REMAINDER does not
-        # pass options through): ``groundstation sitl --vehicles 4 --base-port 14560``.
-        given = ["sitl", "--", *given[1:]]
     args = parser.parse_args(given)
     try:
         return int(args.func(args))

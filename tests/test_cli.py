@@ -203,3 +203,25 @@ def test_sitl_takes_the_simulators_options_as_the_readme_shows() -> None:
         timeout=60,
     )
     assert helped.returncode == 0 and "--vehicles" in helped.stdout
+    assert helped.stdout.startswith("usage: groundstation sitl")  # its own verb, documented
+    for option in ("--base-port", "--autopilot", "--param", "--origin", "--signing-key"):
+        assert option in helped.stdout
+
+
+def test_a_flight_without_control_cycles_shows_no_nan_or_inf() -> None:
+    from rich.console import Console
+
+    from groundstation.cli import flight_table
+    from groundstation.runtime.station import FlightSummary
+
+    nothing = (float("nan"),) * 3  # what the station reports for a list with no samples
+    summary = FlightSummary(
+        "sitl-2", False, "not ready after 30 s", 31.0, 0.0, 0, 0, nothing, nothing, nothing,
+        float("inf"), 1.4, 0, float("inf"), (), (), "", None,
+    )  # fmt: skip
+    console = Console(record=True, width=400)
+    console.print(flight_table(summary))
+    text = " ".join(console.export_text().split()).lower()
+    assert "nan" not in text and "inf" not in text.replace("interlock", "")
+    assert "0 cycles" in text and "dmpc step: none" in text
+    assert "no two vehicles flew together (floor 1.40)" in text
