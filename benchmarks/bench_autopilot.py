@@ -40,7 +40,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 from _flight import flight_figures, machine, report
 
 from groundstation.control.model import DoubleIntegrator, lemma1_bounds
-from groundstation.log.mcap_log import iter_channel_messages, run_metadata
+from groundstation.log.mcap_log import iter_channel_messages
 from groundstation.missions import Mission, mission_from_mapping
 from groundstation.runtime.autopilot_sitl import (
     AutopilotFleet,
@@ -49,9 +49,7 @@ from groundstation.runtime.autopilot_sitl import (
     reported_flight,
     world_origin,
 )
-from groundstation.runtime.compose import make_bridges
-from groundstation.runtime.logsink import LogSink
-from groundstation.runtime.station import Station
+from groundstation.runtime.flight import assemble_flight
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ("ardupilot-3", "ardupilot-5", "px4-3")
@@ -104,27 +102,13 @@ def fly_case(case: str, args: argparse.Namespace, workdir: Path) -> dict[str, An
     with AutopilotFleet(
         mission, autopilot, workdir=workdir / case, fast_boot=args.fast_boot, start_timeout_s=120.0
     ) as fleet:
-        log = LogSink(
-            log_path,
-            run_metadata(
-                scenario=mission.settings.name,
-                controller="dmpc",
-                flock=flock,
-                n=len(mission.vehicles),
-                admm=mission.admm,
-            ),
-        )
-        try:
-            station = Station(
-                mission,
-                make_bridges(mission),
-                log=log,
-                progress=lambda line: print(f"{case}: {line}", file=sys.stderr, flush=True),
-                progress_interval_s=10.0,
-            )
-            summary = station.fly()
-        finally:
-            log.close()
+        with assemble_flight(
+            mission,
+            log_path=log_path,
+            progress=lambda line: print(f"{case}: {line}", file=sys.stderr, flush=True),
+            progress_interval_s=10.0,
+        ) as flight:
+            summary = flight.fly()
         states = fleet.state()
     phases = _phases(log_path)
     start, end = phases["flock"], phases["land"]

@@ -32,9 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 from _flight import add_processes_argument, flight_figures, machine, report, timing_rows  # noqa: E402
 
 from groundstation.missions import Mission, mission_from_mapping  # noqa: E402
-from groundstation.runtime.compose import make_bridges, make_pose_source  # noqa: E402
+from groundstation.runtime.flight import assemble_flight  # noqa: E402
 from groundstation.runtime.sitl import ExperimentProcess, free_udp_ports  # noqa: E402
-from groundstation.runtime.station import FlightSummary, Station  # noqa: E402
+from groundstation.runtime.station import FlightSummary  # noqa: E402
 
 SPACING_M = 0.35
 
@@ -67,33 +67,25 @@ def experiment_mission(
 
 
 def fly(mission: Mission, *, pin_cpu: bool = True) -> FlightSummary:
-    with ExperimentProcess(mission) as rig:
-        bridges = make_bridges(mission)
-        poses = make_pose_source(mission, bridges)
-        assert poses is not None
-        poses.start()
-        station = Station(
+    with (
+        ExperimentProcess(mission) as rig,
+        assemble_flight(
             mission,
-            bridges,
-            poses=poses,
+            sim=rig,  # the flight sets its obstacle moving as the flock starts (Sec. VII)
             progress=lambda line: print(line, file=sys.stderr),
             progress_interval_s=5.0,
             pin_cpu=pin_cpu,
-        )
+        ) as assembled,
+    ):
+        station = assembled.station
         out: list[FlightSummary] = []
         flight = threading.Thread(target=lambda: out.append(station.fly()), daemon=True)
         try:
             flight.start()
-            for _ in range(1200):  # bounded: 120 s to reach the flock step
-                if station.phases["flock"].wait(0.1) or not flight.is_alive():
-                    break
-            if station.phases["flock"].is_set():
-                rig.command("obstacle-go")  # x_o(0) when the flock starts, as in Sec. VII
             flight.join()
         finally:
             station.stop_requested.set()
             flight.join(60.0)
-            poses.close()
     if not out:
         raise SystemExit("the flight did not end")
     return out[0]

@@ -27,9 +27,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 from _flight import add_processes_argument, flight_figures, machine, report, timing_rows
 
 from groundstation.missions import mission_from_mapping
-from groundstation.runtime.compose import make_bridges
+from groundstation.runtime.flight import assemble_flight
 from groundstation.runtime.sitl import SitlProcess, free_udp_ports
-from groundstation.runtime.station import Station
 
 
 def _mission(vehicles: int, minutes: float, processes: int = 0):  # type: ignore[no-untyped-def]
@@ -69,16 +68,17 @@ def main() -> None:
     args = ap.parse_args()
     mission = _mission(args.vehicles, args.minutes, args.processes)
     start = time.time()
-    with SitlProcess(mission, extra_args=["--ready-after", "1.0"]):
-        station = Station(
+    with (
+        SitlProcess(mission, extra_args=["--ready-after", "1.0"]),
+        assemble_flight(
             mission,
-            make_bridges(mission),
             progress=lambda line: print(line, file=sys.stderr),
             progress_interval_s=10.0,
             align_to_poses=not args.no_align,
             pin_cpu=not args.no_pin,
-        )
-        s = station.fly()
+        ) as flight,
+    ):
+        s = flight.fly()
     gaps = {v.vehicle_id: v.max_setpoint_gap_s for v in s.vehicles}
     result = {
         "machine": machine(),

@@ -275,17 +275,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from groundstation.log.mcap_log import run_metadata
     from groundstation.missions import resolve_mission
-    from groundstation.runtime.autopilot_sitl import (
-        AutopilotSitlProcess,
-        sitl_mission,
-        start_sitl,
-    )
-    from groundstation.runtime.compose import make_bridges, make_pose_source
-    from groundstation.runtime.logsink import LogSink
-    from groundstation.runtime.sitl import start_obstacle_with_flock
-    from groundstation.runtime.station import Station
+    from groundstation.runtime.flight import assemble_flight
 
     out = _console()
     mission = resolve_mission(args.mission)
@@ -298,56 +289,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    sitl = None
-    log = None
-    poses = None
     try:
-        if args.sitl == "sim":
-            out.print(f"starting {len(mission.vehicles)} simulated vehicles")
-        elif args.sitl is not None:
-            out.print(f"starting {len(mission.vehicles)} real {args.sitl} SITL instances")
-        if args.sitl is not None:
-            sitl = start_sitl(mission, args.sitl, extra_args=args.sitl_arg or ())
-        if isinstance(sitl, AutopilotSitlProcess):
-            mission = sitl_mission(mission, sitl.autopilot)  # where its relays listen
-        if isinstance(sitl, AutopilotSitlProcess):
-            for vid, (sysid, address, home, workdir) in sitl.vehicles.items():
-                out.print(
-                    escape(f"{vid}: sysid {sysid} on {address}, home {home}, logs in {workdir}")
-                )
-        if args.log is not None:
-            log = LogSink(
-                args.log,
-                run_metadata(
-                    scenario=mission.settings.name,
-                    controller="dmpc",
-                    flock=mission.flock,
-                    n=len(mission.vehicles),
-                    admm=mission.admm,
-                    extra={"kind": "flight", "mission_source": mission.source},
-                ),
-            )
-        bridges = make_bridges(mission)
-        poses = make_pose_source(mission, bridges)
-        if poses is not None:
-            poses.start()
-        station = Station(
+        with assemble_flight(
             mission,
-            bridges,
-            log=log,
+            sitl=args.sitl,
+            sitl_args=args.sitl_arg or (),
+            log_path=args.log,
+            announce=lambda line: out.print(escape(line)),
             progress=lambda line: out.print(escape(line)),
             stop=stop,
-            poses=poses,
-        )
-        start_obstacle_with_flock(sitl, mission, station.phases["flock"])
-        summary = station.fly()
+        ) as flight:
+            summary = flight.fly()
     finally:
-        if poses is not None:
-            poses.close()
-        if log is not None:
-            log.close()
-        if sitl is not None:
-            sitl.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
     out.print(flight_table(summary))

@@ -95,12 +95,8 @@ def run_live(
         GroundStationError: The station does not offer the operator interface, the
             mission is invalid, or the flight raised.
     """
-    from groundstation.log.mcap_log import run_metadata
     from groundstation.missions import resolve_mission
-    from groundstation.runtime.autopilot_sitl import start_sitl
-    from groundstation.runtime.compose import make_bridges, make_pose_source
-    from groundstation.runtime.logsink import LogSink
-    from groundstation.runtime.sitl import start_obstacle_with_flock
+    from groundstation.runtime.flight import assemble_flight
     from groundstation.runtime.station import Station
     from groundstation.tui.app import DashboardApp, FlightEnded
     from groundstation.tui.live import LiveSource
@@ -114,28 +110,10 @@ def run_live(
         )
     mission = resolve_mission(mission_name)
     stop = threading.Event()
-    sim = start_sitl(mission, sitl, extra_args=list(sitl_args)) if sitl else None
-    log = None
-    poses = None
-    try:
-        if log_path is not None:
-            log = LogSink(
-                log_path,
-                run_metadata(
-                    scenario=mission.settings.name,
-                    controller="dmpc",
-                    flock=mission.flock,
-                    n=len(mission.vehicles),
-                    admm=mission.admm,
-                    extra={"kind": "flight", "mission_source": mission.source},
-                ),
-            )
-        bridges = make_bridges(mission)
-        poses = make_pose_source(mission, bridges)
-        if poses is not None:
-            poses.start()
-        station = Station(mission, bridges, log=log, stop=stop, interactive=True, poses=poses)
-        start_obstacle_with_flock(sim, mission, station.phases["flock"])
+    with assemble_flight(
+        mission, sitl=sitl, sitl_args=sitl_args, log_path=log_path, stop=stop, interactive=True
+    ) as assembled:
+        station, mission = assembled.station, assembled.mission
         source = LiveSource(
             station,
             sequence=tuple(step.action for step in mission.sequence),
@@ -162,13 +140,6 @@ def run_live(
         finally:
             stop.set()  # the station lands whatever is airborne and returns
             flight.join()
-    finally:
-        if poses is not None:
-            poses.close()
-        if log is not None:
-            log.close()
-        if sim is not None:
-            sim.close()
     if failure:
         raise failure[0]
     return outcome[0] if outcome else None

@@ -13,10 +13,8 @@ import pytest
 
 from groundstation.control.admm import LocalController
 from groundstation.control.params import AdmmParams, FlockParams
-from groundstation.log.mcap_log import run_metadata
 from groundstation.missions import Mission, mission_from_mapping
-from groundstation.runtime.compose import make_bridges
-from groundstation.runtime.logsink import LogSink
+from groundstation.runtime.flight import assemble_flight
 from groundstation.runtime.sitl import SitlProcess, free_udp_ports
 from groundstation.runtime.station import FlightSummary, Station
 from groundstation.runtime.workers import ControllerFactory, default_controllers
@@ -73,25 +71,10 @@ def sitl(mission: Mission, *extra: str, configure: bool = True) -> Iterator[Sitl
 def fly(
     mission: Mission, log_path: Path | None = None, **station_kwargs: Any
 ) -> tuple[Station, FlightSummary]:
-    log = None
-    if log_path is not None:
-        log = LogSink(
-            log_path,
-            run_metadata(
-                scenario=mission.settings.name,
-                controller="dmpc",
-                flock=mission.flock,
-                n=len(mission.vehicles),
-                admm=mission.admm,
-            ),
-        )
-    station = Station(mission, make_bridges(mission), log=log, **station_kwargs)
-    try:
-        summary = station.fly()
-    finally:
-        if log is not None:
-            log.close()
-    return station, summary
+    """Fly ``mission`` (its vehicles already running) as ``groundstation run`` does."""
+    with assemble_flight(mission, log_path=log_path, **station_kwargs) as flight:
+        summary = flight.fly()
+    return flight.station, summary
 
 
 @pytest.fixture

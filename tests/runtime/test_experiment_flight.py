@@ -14,10 +14,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from groundstation.log.mcap_log import read_flight_log, run_metadata
+from groundstation.log.mcap_log import read_flight_log
 from groundstation.missions import Mission, mission_from_mapping
-from groundstation.runtime.compose import make_bridges, make_pose_source
-from groundstation.runtime.logsink import LogSink
+from groundstation.runtime.flight import assemble_flight
 from groundstation.runtime.sitl import ExperimentProcess
 from groundstation.runtime.station import FlightSummary, Station
 from tests.runtime.conftest import ROOT, free_ports
@@ -43,47 +42,29 @@ def fly_experiment(
     inject: Callable[[ExperimentProcess, Station], None] | None = None,
 ) -> tuple[FlightSummary, dict[str, Any]]:
     with ExperimentProcess(mission) as rig:
-        bridges = make_bridges(mission)
-        poses = make_pose_source(mission, bridges)
-        assert poses is not None
-        poses.start()
-        log = None
-        if log_path is not None:
-            log = LogSink(
-                log_path,
-                run_metadata(
-                    scenario=mission.settings.name,
-                    controller="dmpc",
-                    flock=mission.flock,
-                    n=len(mission.vehicles),
-                    admm=mission.admm,
-                ),
-            )
         lines: list[str] = []
-        station = Station(mission, bridges, log=log, poses=poses, progress=lines.append)
         out: list[FlightSummary] = []
-        flight = threading.Thread(target=lambda: out.append(station.fly()), daemon=True)
-        try:
-            flight.start()
-            for _ in range(600):  # bounded: 60 s
-                if station.phases["flock"].wait(0.1) or not flight.is_alive():
-                    break
-            flight.join(0.0)
-            assert station.phases["flock"].is_set(), (
-                f"never started flocking: {out[0].reason if out else 'still running'}; "
-                + " | ".join(lines[-12:])
-            )
-            rig.command("obstacle-go")  # x_o(0) when the flock starts, as in Sec. VII
-            if inject is not None:
-                threading.Event().wait(3.0)  # into the flight
-                inject(rig, station)
-            flight.join(120.0)
-        finally:
-            station.stop_requested.set()
-            flight.join(60.0)
-            poses.close()
-            if log is not None:
-                log.close()
+        with assemble_flight(mission, sim=rig, log_path=log_path, progress=lines.append) as f:
+            station = f.station
+            flight = threading.Thread(target=lambda: out.append(station.fly()), daemon=True)
+            try:
+                flight.start()
+                for _ in range(600):  # bounded: 60 s
+                    if station.phases["flock"].wait(0.1) or not flight.is_alive():
+                        break
+                flight.join(0.0)
+                assert station.phases["flock"].is_set(), (
+                    f"never started flocking: {out[0].reason if out else 'still running'}; "
+                    + " | ".join(lines[-12:])
+                )
+                # The flight sets the obstacle moving as the flock starts (x_o(0), Sec. VII).
+                if inject is not None:
+                    threading.Event().wait(3.0)  # into the flight
+                    inject(rig, station)
+                flight.join(120.0)
+            finally:
+                station.stop_requested.set()
+                flight.join(60.0)
         state = rig.state()
     assert out, "the flight did not end"
     return out[0], state

@@ -13,7 +13,8 @@ from typing import Any
 
 import pytest
 
-from groundstation.runtime.station import FlightSummary, Station
+from groundstation.runtime.flight import assemble_flight
+from groundstation.runtime.station import FlightSummary
 from sim.mavlink_vehicle import PX4_TAKEOFF_ACCEPT_M
 from tests.runtime.conftest import fly, make_mission, mission_data, sitl
 
@@ -61,8 +62,8 @@ def test_a_vehicle_switched_out_of_offboard_mid_flock_is_a_fault_not_a_success(
 ) -> None:
     data = _px4_mission(flock_s=8.0)
     mission = make_mission(data)
-    with sitl(mission) as proc:
-        station = Station(mission, _bridges(mission), progress=lines.append)
+    with sitl(mission) as proc, assemble_flight(mission, progress=lines.append) as flight:
+        station = flight.station
 
         def pilot_takes_over() -> None:  # another ground station switches v2 to LOITER
             if station.phases["flock"].wait(timeout=120.0):
@@ -106,9 +107,8 @@ def test_takeoff_counts_from_home_with_the_autopilots_own_acceptance(lines: list
         {"action": "land"},
     ]
     mission = make_mission(data)
-    with sitl(mission):
-        station = Station(mission, _bridges(mission), progress=lines.append)
-        summary = station.fly()
+    with sitl(mission), assemble_flight(mission, progress=lines.append) as flight:
+        summary = flight.fly()
     assert summary.clean, (summary.reason, summary.problems)
     assert all(v.took_off for v in summary.vehicles)
     assert any("all 4 vehicles at 3 m" in line for line in lines), lines
@@ -118,12 +118,6 @@ def test_takeoff_counts_from_home_with_the_autopilots_own_acceptance(lines: list
     for line in ended:  # up by PX4's word, short of the station's own tolerance
         height = float(line.split(" at ")[1].split(" m above home")[0])
         assert 3.0 - PX4_TAKEOFF_ACCEPT_M - 0.2 <= height < 3.0 - tolerance, line
-
-
-def _bridges(mission: Any) -> Any:
-    from groundstation.runtime.compose import make_bridges
-
-    return make_bridges(mission)
 
 
 def test_a_vehicle_at_height_still_in_auto_takeoff_is_not_up_yet(lines: list[str]) -> None:

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from groundstation.control.admm import LocalController
+from groundstation.runtime.flight import assemble_flight
 from groundstation.runtime.sitl import SitlProcess
 from groundstation.runtime.station import FlightSummary, Station
 from groundstation.safety.monitors import Action
@@ -30,11 +31,9 @@ def _fly_with_fault(
     **station_kwargs: Any,
 ) -> tuple[FlightSummary, dict[str, Any], Station]:
     """Fly the mission, call ``inject`` 2 s into the flocking, return the summary."""
-    from groundstation.runtime.compose import make_bridges
-
     mission = make_mission(data)
-    with sitl(mission) as proc:
-        station = Station(mission, make_bridges(mission), **station_kwargs)
+    with sitl(mission) as proc, assemble_flight(mission, **station_kwargs) as assembled:
+        station = assembled.station
         result: list[FlightSummary] = []
         flight = threading.Thread(target=lambda: result.append(station.fly()), daemon=True)
         flight.start()

@@ -11,7 +11,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from groundstation.runtime.compose import make_bridges
+from groundstation.runtime.flight import assemble_flight
 from groundstation.runtime.snapshot import StationSnapshot
 from groundstation.runtime.station import FlightSummary, Station
 from tests.runtime.conftest import make_mission, mission_data, sitl
@@ -41,8 +41,8 @@ def _speed(snap: StationSnapshot, vid: str) -> float:
 
 def test_an_operator_steps_through_the_mission_and_acts_on_the_flock() -> None:
     mission = make_mission(mission_data())
-    with sitl(mission) as proc:
-        station = Station(mission, make_bridges(mission), interactive=True)
+    with sitl(mission) as proc, assemble_flight(mission, interactive=True) as assembled:
+        station = assembled.station
         out: list[FlightSummary] = []
         flight = threading.Thread(target=lambda: out.append(station.fly()), daemon=True)
         flight.start()
