@@ -70,6 +70,7 @@ from groundstation.runtime.compose import (
     obstacle_body_id,
     world_origin_from_anchor,
 )
+from groundstation.runtime.cycle_stats import FlightFigures
 from groundstation.runtime.delay import InputHistory
 from groundstation.runtime.gap import TOPIC_COST_GAP, GapMonitor, cost_gap_payload
 from groundstation.runtime.logsink import LogSink
@@ -275,17 +276,6 @@ def next_cycle_start(
     return deadline_s
 
 
-def _percentiles(values: Sequence[float]) -> tuple[float, float, float]:
-    if not values:
-        return (math.nan, math.nan, math.nan)
-    arr = np.asarray(values, dtype=float)
-    return (
-        float(np.percentile(arr, 50)),
-        float(np.percentile(arr, 99)),
-        float(np.max(arr)),
-    )
-
-
 @dataclass
 class _Vehicle:
     """The station's book-keeping of one vehicle (owned by the station thread)."""
@@ -398,13 +388,7 @@ class Station:
         """Processes that ran the controller workers (the station's included)."""
         self._t0 = clock()
         self._cycle_k = 0
-        self._lateness: list[float] = []
-        self._compute: list[float] = []
-        self._latency: list[float] = []
-        self._missed = 0
-        self._min_sep = math.inf
-        self._violations = 0
-        self._min_obs = math.inf
+        self.figures = FlightFigures()  # bounded: a flight of any length
         self._flock_s = 0.0
         self._last_progress = -math.inf
         self._operator: list[Callable[[], None]] = []
@@ -1017,13 +1001,13 @@ class Station:
             if until(now):
                 return
             lateness = now - next_s
-            self._lateness.append(1e3 * max(lateness, 0.0))
+            self.figures.lateness.add(1e3 * max(lateness, 0.0))
             deadline = next_s + period
             self._newest_pose_s = None
             self._cycle(now, deadline, control)
             end = self._clock()
             if end > deadline:
-                self._missed += 1
+                self.figures.missed += 1
             next_s = next_cycle_start(
                 deadline,
                 end,
@@ -1320,7 +1304,7 @@ class Station:
             deadline - 0.1 * flock.sample_time_s,
             on_result=send,
         )
-        self._compute.append(result.compute_ms)
+        self.figures.compute.add(result.compute_ms)
         self._last_step = result
         for i in result.late:
             self._fly_last_plan(self._vehicles[i], poses[i], states[i][flock.dim :], now)
@@ -1495,7 +1479,7 @@ class Station:
             v.setpoint_refused = True
             return
         if pose is not None:
-            self._latency.append(1e3 * (self._clock() - pose.time_s))
+            self.figures.latency.add(1e3 * (self._clock() - pose.time_s))
 
     # ------------------------------------------------------------------ measuring
 
@@ -1513,11 +1497,8 @@ class Station:
             return
         p = np.array(pts)
         if len(pts) >= 2:
-            m = min_pairwise_distance(p)
-            self._min_sep = min(self._min_sep, m)
-            if m < self.separation_floor_m:
-                self._violations += 1
-        self._min_obs = min(self._min_obs, min_obstacle_distance(p, obstacles))
+            self.figures.separation(min_pairwise_distance(p), self.separation_floor_m)
+        self.figures.obstacle(min_obstacle_distance(p, obstacles))
 
     def _log_cycle(
         self,
@@ -1593,7 +1574,7 @@ class Station:
             TOPIC_CYCLE,
             {
                 "t": t,
-                "lateness_ms": self._lateness[-1] if self._lateness else 0.0,
+                "lateness_ms": self.figures.lateness.last if self.figures.lateness.count else 0.0,
                 "compute_ms": stats.compute_ms,
                 "late_workers": list(step.late) if step else [],
                 "errors": {str(k): v for k, v in (step.errors.items() if step else [])},
@@ -1678,7 +1659,7 @@ class Station:
             compute_ms=float(step.compute_ms) if step else 0.0,
             period_ms=1e3 * self.mission.flock.sample_time_s,
             fallbacks=int(sum(step.fallback.values())) if step else 0,
-            missed_deadlines=self._missed,
+            missed_deadlines=self.figures.missed,
             events=tuple(self._recent),
             separation_bound_m=step.separation_bound_m if step else math.inf,
             filter_changed=step.filter_counts[0] if step else 0,
@@ -1696,11 +1677,11 @@ class Station:
         for v in self._vehicles:
             counts[v.status.value] = counts.get(v.status.value, 0) + 1
         status = " ".join(f"{k}={c}" for k, c in sorted(counts.items()))
-        sep = "-" if math.isinf(self._min_sep) else f"{self._min_sep:.2f} m"
-        comp = f"{np.median(self._compute[-20:]):.0f} ms" if self._compute else "-"
+        fig = self.figures
+        sep = "-" if math.isinf(fig.min_separation_m) else f"{fig.min_separation_m:.2f} m"
+        comp = f"{fig.compute.recent_median():.0f} ms" if fig.compute.count else "-"
         return (
-            f"t={now - self._t0:6.1f} s  {status}  min sep {sep}  step {comp}  "
-            f"missed {self._missed}"
+            f"t={now - self._t0:6.1f} s  {status}  min sep {sep}  step {comp}  missed {fig.missed}"
         )
 
     def _summary(self, completed: bool, reason: str) -> FlightSummary:
@@ -1730,14 +1711,14 @@ class Station:
             duration_s=self._clock() - self._t0,
             flock_s=self._flock_s,
             cycles=self._cycle_k,
-            missed_deadlines=self._missed,
-            lateness_ms=_percentiles(self._lateness),
-            compute_ms=_percentiles(self._compute),
-            latency_ms=_percentiles(self._latency),
-            min_separation_m=self._min_sep,
+            missed_deadlines=self.figures.missed,
+            lateness_ms=self.figures.lateness.summary(),
+            compute_ms=self.figures.compute.summary(),
+            latency_ms=self.figures.latency.summary(),
+            min_separation_m=self.figures.min_separation_m,
             separation_floor_m=self.separation_floor_m,
-            separation_violations=self._violations,
-            min_obstacle_distance_m=self._min_obs,
+            separation_violations=self.figures.violations,
+            min_obstacle_distance_m=self.figures.min_obstacle_m,
             vehicles=tuple(vehicles),
             events=self.supervisor.events(),
             log_path=str(self._log.path) if self._log is not None else "",
@@ -1762,10 +1743,10 @@ class Station:
                 )
             elif never:
                 out.append(f"{v.vid} never flew the flock")
-        if self._violations:
+        if self.figures.violations:
             out.append(
                 f"separation below the floor {self.separation_floor_m:.2f} m in "
-                f"{self._violations} cycles (closest {self._min_sep:.2f} m)"
+                f"{self.figures.violations} cycles (closest {self.figures.min_separation_m:.2f} m)"
             )
         return tuple(out)
 

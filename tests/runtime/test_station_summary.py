@@ -12,7 +12,8 @@ def test_separation_below_the_floor_is_a_problem_of_the_flight_not_a_clean_compl
     station = Station(mission, make_bridges(mission), pin_cpu=False)
     try:
         assert station._problems() == ()
-        station._violations, station._min_sep = 12, 1.25  # as a flight's cycles counted them
+        station.figures.separation(1.25, station.separation_floor_m)  # as a cycle counts it
+        station.figures.violations = 12
         problems = station._problems()
         assert problems == ("separation below the floor 1.40 m in 12 cycles (closest 1.25 m)",)
     finally:
