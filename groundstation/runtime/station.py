@@ -289,8 +289,10 @@ class _Vehicle:
     status: Status = Status.IDLE
     took_off: bool = False
     handled: Action = Action.NONE
-    land_sent: bool = False  # a land command was acknowledged
-    land_busy: bool = False  # a land command is in flight
+    land_sent: bool = False  # a land command was acknowledged (set on the station thread)
+    # The land command in flight on the command thread; its result (acknowledged or not)
+    # is read back on the station thread (_land_result), never written from the other.
+    land_request: concurrent.futures.Future[bool] | None = None
     last_result_s: float | None = None
     error: str | None = None
     fallback_streak: int = 0
@@ -1154,23 +1156,35 @@ class Station:
 
     def _land(self, v: _Vehicle) -> None:
         """Send LAND on the vehicle's command thread (again later if it fails)."""
-        if v.land_busy:
-            return
-        v.land_busy = True
-        v.commands.submit(self._land_command, v)
+        self._land_result(v)
+        if v.land_request is not None:
+            return  # one in flight
+        v.land_request = v.commands.submit(self._land_command, v)
 
-    def _land_command(self, v: _Vehicle) -> None:
+    def _land_command(self, v: _Vehicle) -> bool:
+        """On the command thread: whether the vehicle acknowledged LAND."""
         try:
             v.bridge.land(self.mission.settings.command_timeout_s)
-            v.land_sent = True
+            return True
         except BridgeError as e:
             self._failed(v, f"land failed: {e} (will retry when its link is back)")
-        finally:
-            v.land_busy = False
+            return False
+
+    def _land_result(self, v: _Vehicle) -> None:
+        """Take a finished land command's result (station thread)."""
+        request = v.land_request
+        if request is None or not request.done():
+            return
+        v.land_request = None
+        try:
+            v.land_sent = v.land_sent or request.result()
+        except Exception as e:  # a bug in a bridge: report it, retry later
+            self._failed(v, f"land raised {type(e).__name__}: {e}")
 
     def _update_landed(self, views: Mapping[str, VehicleView]) -> None:
         for v in self._vehicles:
             tel = views[v.vid].telemetry
+            self._land_result(v)
             if v.status == Status.LANDING and not v.land_sent and tel.link_ok:
                 self._land(v)  # its link came back: land it now
             if v.status in (Status.LANDING, Status.KILLED) and tel.landed and not tel.armed:
