@@ -33,7 +33,7 @@ a fence that does not contain the start positions is a
                      share_origin (bool, default true), start_tolerance_m (default 1)
     [[vehicles]]     id, address (pymavlink connection string), sysid, start_m,
                      bridge ("mavlink"), autopilot ("ardupilot" | "px4"),
-                     response_delay_s (default by autopilot, RESPONSE_DELAY_S)
+                     response_delay_s (default by bridge kind and autopilot, bridges/kinds.py)
     [[sequence]]     action = connect | prearm | arm | takeoff (altitude_m) |
                      flock (duration_s) | land; default: all six in that order
 
@@ -75,6 +75,7 @@ from typing import Any
 import numpy as np
 
 from bridges.base import FloatArray
+from bridges.kinds import BRIDGE_KINDS, autopilots, bridge_kind
 from groundstation.config import (
     TomlParser,
     dataclass_values,
@@ -94,8 +95,8 @@ from groundstation.safety.monitors import KINDS, Action, InterlockConfig
 from groundstation.safety.preflight import PARAMETER_NAME, ParameterRequirements, ParameterRule
 
 ACTIONS = ("connect", "prearm", "arm", "takeoff", "flock", "land")
-BRIDGES = ("mavlink", "crazyflie")
-AUTOPILOTS = ("ardupilot", "px4")
+BRIDGES = tuple(BRIDGE_KINDS)  # bridges/kinds.py, the registry
+AUTOPILOTS = autopilots()
 POSE_SOURCES = ("mavlink", "mocap")
 MOCAP_SYSTEMS = ("sim", "vicon", "optitrack", "qualisys", "vrpn", "mock")
 
@@ -125,15 +126,6 @@ _VEHICLE_KEYS = (
     "body",
     "response_delay_s",
 )
-RESPONSE_DELAY_S = {"ardupilot": 0.2, "px4": 0.0}
-"""An autopilot's dead time between a setpoint's sending and its effect, by default
-(docs/autopilots.md: ArduCopter 4.7 SITL in GUIDED 0.21 s, PX4 1.16 SIH none measured);
-a Crazyflie's commander is taken to act at once."""
-VELOCITY_LEAD = {"ardupilot": 0.5, "px4": 1.0}
-"""How far into a control step the velocity target of a flock setpoint lies, by autopilot
-(the station sends the planned velocity there with the input fed forward; half-way for a
-loop that follows the feed-forward, ArduCopter and a Crazyflie; one step for PX4, whose
-loop follows it at about 84 %: docs/autopilots.md, "With the delay compensated")."""
 _MOCAP_KEYS = (
     "system",
     "address",
@@ -214,8 +206,8 @@ class VehicleSpec:
         body: Its rigid-body name in the mocap system (default: its id).
         response_delay_s: Its dead time from a setpoint's sending to its effect; the
             station plans from the state it will be in by then
-            (:mod:`groundstation.runtime.delay`). Default: :data:`RESPONSE_DELAY_S` of
-            its autopilot for MAVLink, 0 for a Crazyflie.
+            (:mod:`groundstation.runtime.delay`). Default: its bridge kind's for its
+            autopilot (``bridges.kinds``: ArduCopter 0.2 s, PX4 and a Crazyflie 0).
     """
 
     vehicle_id: str
@@ -234,8 +226,10 @@ class VehicleSpec:
 
 
 def velocity_lead(vehicle: VehicleSpec) -> float:
-    """:data:`VELOCITY_LEAD` of the vehicle's autopilot (MAVLink), half-way otherwise."""
-    return VELOCITY_LEAD[vehicle.autopilot] if vehicle.bridge == "mavlink" else 0.5
+    """How far into a control step the velocity target of the vehicle's flock setpoints
+    lies: its bridge kind's for its autopilot (``bridges.kinds``; half-way for a loop
+    that follows the feed-forward, ArduCopter and a Crazyflie; one step for PX4)."""
+    return bridge_kind(vehicle.bridge).lead_for(vehicle.autopilot)
 
 
 @dataclass(frozen=True, slots=True)
@@ -649,22 +643,22 @@ def _vehicle_specs(p: TomlParser, raw: object, flock: FlockParams) -> tuple[Vehi
         address = p.string(p.required(table, "address", key), f"{key}.address")
         if not address.strip():
             raise p.fail(f"{key}.address", "must not be empty")
-        bridge_kind = table.get("bridge", "mavlink")
-        if bridge_kind == "mavlink":
+        bridge = p.string(table.get("bridge", "mavlink"), f"{key}.bridge")
+        if bridge not in BRIDGE_KINDS:  # the registry as it is now, kinds added later too
+            raise p.fail(f"{key}.bridge", f"must be one of {', '.join(BRIDGE_KINDS)}")
+        kind = bridge_kind(bridge)
+        if kind.sysid_required:
             sysid = p.integer(p.required(table, "sysid", key), f"{key}.sysid")
         else:
             sysid = p.integer(table.get("sysid", i + 1), f"{key}.sysid")
         if not 1 <= sysid <= 254:
             raise p.fail(f"{key}.sysid", f"must be in 1..254, got {sysid}")
         start = p.vector(p.required(table, "start_m", key), 2, f"{key}.start_m")
-        bridge = p.string(table.get("bridge", "mavlink"), f"{key}.bridge")
-        if bridge not in BRIDGES:
-            raise p.fail(f"{key}.bridge", f"must be one of {', '.join(BRIDGES)}")
         body = p.string(table.get("body", vid), f"{key}.body")
         autopilot = p.string(table.get("autopilot", "ardupilot"), f"{key}.autopilot")
         if autopilot not in AUTOPILOTS:
             raise p.fail(f"{key}.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
-        default_delay = RESPONSE_DELAY_S[autopilot] if bridge == "mavlink" else 0.0
+        default_delay = kind.delay_for(autopilot)
         delay = p.number(table.get("response_delay_s", default_delay), f"{key}.response_delay_s")
         if not 0.0 <= delay <= 1.0:
             raise p.fail(f"{key}.response_delay_s", f"must be in [0, 1] s, got {delay:g}")
@@ -682,11 +676,8 @@ def _vehicle_specs(p: TomlParser, raw: object, flock: FlockParams) -> tuple[Vehi
                     f"{gap:.3g} m from vehicles[{j}] ({other.vehicle_id}), closer than "
                     f"flock.r_sep_m = {flock.r_sep_m:g} m",
                 )
-        if bridge == "crazyflie" and not address.startswith(("radio://", "udp://", "usb://")):
-            raise p.fail(
-                f"{key}.address",
-                f"a Crazyflie needs a radio://, udp:// or usb:// URI, got {address!r}",
-            )
+        if not kind.address_ok(address):
+            raise p.fail(f"{key}.address", f"{kind.address_hint}, got {address!r}")
         out.append(VehicleSpec(vid, address, sysid, start, bridge, autopilot, body, delay))
     return tuple(out)
 
@@ -735,7 +726,7 @@ def _world(
             origin = GeodeticPoint(float(lla[0]), float(lla[1]), float(lla[2]))
         except GeodesyError as e:
             raise p.fail("world.origin_lla", f"not a place on Earth: {e}") from e
-    mavlink = [v for v in vehicles if v.bridge == "mavlink"]
+    geodetic = [v for v in vehicles if bridge_kind(v.bridge).geodetic]
     anchor = None
     if "anchor" in table:
         anchor = p.string(table["anchor"], "world.anchor")
@@ -749,12 +740,12 @@ def _world(
         if spec is None:
             ids = ", ".join(v.vehicle_id for v in vehicles)
             raise p.fail("world.anchor", f"{anchor!r} is not a vehicle of the mission ({ids})")
-        if spec.bridge != "mavlink":
+        if not bridge_kind(spec.bridge).geodetic:
             raise p.fail(
                 "world.anchor", f"{anchor!r} is a {spec.bridge} vehicle: it has no EKF origin"
             )
-    elif origin is None and pose_source != "mocap" and mavlink:
-        anchor = mavlink[0].vehicle_id
+    elif origin is None and pose_source != "mocap" and geodetic:
+        anchor = geodetic[0].vehicle_id
     share = True
     if "share_origin" in table:
         share = p.boolean(table["share_origin"], "world.share_origin")
@@ -929,8 +920,6 @@ def _key_from_hex(p: TomlParser, text: str, key: str) -> bytes:
 
 __all__ = [
     "ACTIONS",
-    "RESPONSE_DELAY_S",
-    "VELOCITY_LEAD",
     "Mission",
     "MissionSettings",
     "MocapSettings",

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bridges.kinds import bridge_kind
 from groundstation.errors import ConfigError
 from groundstation.missions import (
-    RESPONSE_DELAY_S,
     load_mission,
     mission_from_mapping,
     velocity_lead,
@@ -219,8 +219,9 @@ def test_a_vehicles_response_delay_defaults_by_autopilot_and_is_checked() -> Non
     data["vehicles"][2]["response_delay_s"] = 0.35
     m = mission_from_mapping(data, "mission.toml")
     delays = [v.response_delay_s for v in m.vehicles]
-    assert delays[:3] == [RESPONSE_DELAY_S["ardupilot"], RESPONSE_DELAY_S["px4"], 0.35]
-    assert RESPONSE_DELAY_S["ardupilot"] > 0.0 == RESPONSE_DELAY_S["px4"]
+    mavlink = bridge_kind("mavlink")
+    assert delays[:3] == [mavlink.delay_for("ardupilot"), mavlink.delay_for("px4"), 0.35]
+    assert delays[0] == 0.2 and delays[1] == 0.0  # docs/autopilots.md's measured dead times
     for bad in (-0.1, 1.5, float("nan")):
         data = _example()
         data["vehicles"][0]["response_delay_s"] = bad

@@ -79,6 +79,7 @@ from bridges.crazyflie.link import (
     StopStream,
     StreamSetpoint,
 )
+from bridges.kinds import BridgeSettings
 
 CLOSE_JOIN_TIMEOUT_S = 3.0
 _ANSWER_MARGIN_S = 1.0
@@ -520,4 +521,14 @@ class CrazyflieBridge:
 if TYPE_CHECKING:  # mypy checks that the class implements the protocol
     _conforms: VehicleBridge = CrazyflieBridge("", "")
 
-__all__ = ["CrazyflieBridge", "default_crazyflie_factory", "init_cflib_drivers"]
+__all__ = ["CrazyflieBridge", "build_bridge", "default_crazyflie_factory", "init_cflib_drivers"]
+
+
+def build_bridge(settings: BridgeSettings) -> CrazyflieBridge:
+    """The bridge of a mission's Crazyflie (the registry's builder, ``bridges.kinds``)."""
+    return CrazyflieBridge(
+        settings.vehicle_id,
+        settings.address,
+        clock=settings.clock,
+        setpoint_rate_hz=settings.setpoint_rate_hz,
+    )

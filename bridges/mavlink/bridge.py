@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeoutError
-from typing import TYPE_CHECKING, Literal, TypeVar
+from typing import TYPE_CHECKING, Literal, TypeVar, cast
 
 from bridges.base import (
     BridgeError,
@@ -48,6 +48,7 @@ from bridges.base import (
     Telemetry,
     VehicleBridge,
 )
+from bridges.kinds import BridgeSettings
 from bridges.mavlink import codec, params
 from bridges.mavlink.link import (
     CommandRequest,
@@ -778,4 +779,22 @@ def _signature_hint(stats: MavlinkStats) -> str:
 if TYPE_CHECKING:  # mypy checks that the class implements the protocol
     _conforms: VehicleBridge = MavlinkBridge("", "", target_system=1)
 
-__all__ = ["UNSIGNED_PROBE_S", "MavlinkBridge", "MavlinkStats"]
+__all__ = ["UNSIGNED_PROBE_S", "MavlinkBridge", "MavlinkStats", "build_bridge"]
+
+
+def build_bridge(settings: BridgeSettings) -> MavlinkBridge:
+    """The bridge of a mission's MAVLink vehicle (the registry's builder, ``bridges.kinds``)."""
+    return MavlinkBridge(
+        settings.vehicle_id,
+        settings.address,
+        target_system=settings.sysid,
+        autopilot=cast(Literal["ardupilot", "px4"], settings.autopilot),
+        setpoint_rate_hz=settings.setpoint_rate_hz,
+        pose_rate_hz=30.0,  # 3 poses a control period; 50 Hz measured slower (GIL)
+        link_timeout_s=settings.link_timeout_s,
+        signing_key=settings.signing_key,
+        install_signing=settings.install_signing,
+        clock=settings.clock,
+        world_origin=settings.world_origin,
+        share_origin=settings.share_origin,
+    )

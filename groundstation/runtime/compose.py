@@ -6,9 +6,10 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING, Literal, cast
+from typing import TYPE_CHECKING
 
 from bridges.base import BridgeError, VehicleBridge
+from bridges.kinds import BridgeSettings, bridge_kind
 from groundstation.geodesy import DEFAULT_WORLD_ORIGIN, GeodeticPoint, origin_placing
 from groundstation.missions import Mission
 
@@ -60,34 +61,20 @@ def make_bridges(
     world_origin = known_world_origin(mission)
     link_timeout = min(mission.interlocks.link_timeout_s, 1.5)
     for spec in mission.vehicles:
-        if spec.bridge == "mavlink":
-            from bridges.mavlink.bridge import MavlinkBridge  # pymavlink only when needed
-
-            out[spec.vehicle_id] = MavlinkBridge(
-                spec.vehicle_id,
-                spec.address,
-                target_system=spec.sysid,
-                autopilot=cast(Literal["ardupilot", "px4"], spec.autopilot),
-                setpoint_rate_hz=mission.settings.setpoint_rate_hz,
-                pose_rate_hz=30.0,  # 3 poses a control period; 50 Hz measured slower (GIL)
-                link_timeout_s=link_timeout,
-                signing_key=mission.signing_key,
-                install_signing=mission.signing_install,
-                clock=clock,
-                world_origin=world_origin,
-                share_origin=mission.world.share_origin,
-            )
-        elif spec.bridge == "crazyflie":
-            from bridges.crazyflie.bridge import CrazyflieBridge  # cflib only when needed
-
-            out[spec.vehicle_id] = CrazyflieBridge(
-                spec.vehicle_id,
-                spec.address,
-                clock=clock,
-                setpoint_rate_hz=mission.settings.setpoint_rate_hz,
-            )
-        else:  # pragma: no cover - the loader refuses others
-            raise ValueError(f"{spec.vehicle_id}: no bridge of kind {spec.bridge!r}")
+        settings = BridgeSettings(
+            vehicle_id=spec.vehicle_id,
+            address=spec.address,
+            sysid=spec.sysid,
+            autopilot=spec.autopilot,
+            setpoint_rate_hz=mission.settings.setpoint_rate_hz,
+            link_timeout_s=link_timeout,
+            clock=clock,
+            signing_key=mission.signing_key,
+            install_signing=mission.signing_install,
+            world_origin=world_origin,
+            share_origin=mission.world.share_origin,
+        )
+        out[spec.vehicle_id] = bridge_kind(spec.bridge).build(settings)
     return out
 
 

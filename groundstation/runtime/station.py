@@ -1460,7 +1460,8 @@ class Station:
         a(t) = u + (v_target − v(t))/τ (ArduCopter, a Crazyflie): it then averages u over
         the step, where the velocity one step ahead adds ts·u/(2τ) to every input (9 % on
         ArduCopter, τ ≈ 0.53 s, at ts = 0.1 s). One step ahead for PX4, whose loop
-        follows the feed-forward at about 84 % (``missions.VELOCITY_LEAD``).
+        follows the feed-forward at about 84 % (the bridge kind's ``velocity_lead``,
+        ``bridges.kinds``).
         """
         ts = self.mission.flock.sample_time_s
         vxy = planned_v + v.velocity_lead * ts * u
