@@ -1085,8 +1085,9 @@ class Station:
             self._hold_overridden(views)
             self._hover_flocking(views)
         self._measure(views, obstacles)  # after the setpoints are out: not on their path
-        self._log_cycle(now, views, control, reference, obstacles)
-        self._publish_snapshot(now, views, reference, obstacles)
+        geometry = self._cycle_geometry(views)  # once, for the log and the dashboard
+        self._log_cycle(now, views, control, reference, obstacles, geometry)
+        self._publish_snapshot(now, views, reference, obstacles, geometry)
         if now - self._last_progress >= self._progress_s:
             self._last_progress = now
             self._progress(self._progress_line(now, views))
@@ -1515,6 +1516,51 @@ class Station:
             self.figures.separation(min_pairwise_distance(p), self.separation_floor_m)
         self.figures.obstacle(min_obstacle_distance(p, obstacles))
 
+    def _step_stats(self, step: FlockStepResult | None) -> ControlStats:
+        """The figures of the last DMPC step, for the log record and the dashboard alike
+        (zeros before the first)."""
+        if step is None:
+            return ControlStats(iterations=0, converged=False, separation_bound_m=math.inf)
+        changed, kept, relaxed = step.filter_counts
+        return ControlStats(
+            iterations=step.iterations,
+            residual=float(step.residual),
+            converged=bool(step.residual <= self.mission.admm.epsilon),
+            compute_ms=float(step.compute_ms),
+            solver_ms=float(step.solver_ms),
+            fallbacks=int(sum(step.fallback.values())),
+            infeasible=int(step.infeasible),
+            filtered=changed + kept,
+            kept=kept,
+            relaxed=relaxed,
+            separation_bound_m=step.separation_bound_m,
+        )
+
+    def _cycle_geometry(
+        self, views: Mapping[str, VehicleView] | None
+    ) -> tuple[FloatArray, FloatArray, tuple[tuple[int, int], ...]]:
+        """(positions, velocities) in the plane by vehicle index (nan where unknown) and
+        the proximity graph (4) of the vehicles with a pose: computed once a cycle
+        for the log record and the dashboard snapshot."""
+        n = len(self._vehicles)
+        pos = np.full((n, 2), np.nan)
+        vel = np.full((n, 2), np.nan)
+        for v in self._vehicles:
+            tel = views[v.vid].telemetry if views is not None else v.bridge.telemetry()
+            if tel.pose is not None:
+                pos[v.index] = tel.pose.position_enu_m[:2]
+                vel[v.index] = tel.pose.velocity_enu_mps[:2]
+        idx = np.flatnonzero(np.all(np.isfinite(pos), axis=1))
+        edges = (
+            tuple(
+                (int(idx[i]), int(idx[j]))
+                for i, j in graph_edges(pos[idx], self.mission.flock.r_comm_m)
+            )
+            if idx.size
+            else ()
+        )
+        return pos, vel, edges
+
     def _log_cycle(
         self,
         now: float,
@@ -1522,6 +1568,7 @@ class Station:
         control: bool,
         reference: Reference,
         obstacles: tuple[Obstacle, ...],
+        geometry: tuple[FloatArray, FloatArray, tuple[tuple[int, int], ...]],
     ) -> None:
         self._cycle_k += 1
         if self._log is None:
@@ -1537,40 +1584,10 @@ class Station:
             )
         self._log.event(TOPIC_VEHICLES, {"t": t, "vehicles": vehicles}, t)
         step = self._last_step if control else None
-        n = len(self._vehicles)
-        pos = np.full((n, 2), np.nan)
-        vel = np.full((n, 2), np.nan)
-        inputs = np.zeros((n, 2))
-        for v in self._vehicles:
-            pose = views[v.vid].telemetry.pose
-            if pose is not None:
-                pos[v.index] = pose.position_enu_m[:2]
-                vel[v.index] = pose.velocity_enu_mps[:2]
-            inputs[v.index] = v.last_input
-        finite = np.all(np.isfinite(pos), axis=1)
-        idx = np.flatnonzero(finite)
-        e = (
-            tuple(
-                (int(idx[i]), int(idx[j]))
-                for i, j in graph_edges(pos[idx], self.mission.flock.r_comm_m)
-            )
-            if idx.size
-            else ()
-        )
+        pos, vel, e = geometry
+        inputs = np.array([v.last_input for v in self._vehicles], dtype=float).reshape(-1, 2)
+        stats = self._step_stats(step)
         changed, kept, relaxed = step.filter_counts if step else (0, 0, 0)
-        stats = ControlStats(
-            iterations=step.iterations if step else 0,
-            residual=float(step.residual) if step else 0.0,
-            converged=bool(step and step.residual <= self.mission.admm.epsilon),
-            compute_ms=float(step.compute_ms) if step else 0.0,
-            solver_ms=float(step.solver_ms) if step else 0.0,
-            fallbacks=int(sum(step.fallback.values())) if step else 0,
-            infeasible=int(step.infeasible) if step else 0,
-            filtered=changed + kept,
-            kept=kept,
-            relaxed=relaxed,
-            separation_bound_m=step.separation_bound_m if step else math.inf,
-        )
         mask = np.array([bool(step and step.fallback.get(v.index, False)) for v in self._vehicles])
         record = StepRecord(
             k=self._cycle_k,
@@ -1609,6 +1626,7 @@ class Station:
         views: Mapping[str, VehicleView] | None,
         reference: Reference | None = None,
         obstacles: tuple[Obstacle, ...] | None = None,
+        geometry: tuple[FloatArray, FloatArray, tuple[tuple[int, int], ...]] | None = None,
     ) -> None:
         vehicles = []
         positions: list[FloatArray] = []
@@ -1647,13 +1665,14 @@ class Station:
             err = tracking_error(
                 np.array(flocking_states), ref.stacked(), q_weights(self.mission.flock)
             )
-        step = self._last_step
-        idx = [i for i, v in enumerate(self._vehicles) if v.status == Status.FLOCKING]
-        pts = [vehicles[i].position_enu_m for i in idx]
+        stats = self._step_stats(self._last_step)
+        flocking = {v.index for v in self._vehicles if v.status == Status.FLOCKING}
         edges: tuple[tuple[int, int], ...] = ()
-        if idx and all(p is not None for p in pts):
-            xy = np.array([p[:2] for p in pts if p is not None])
-            edges = tuple((idx[a], idx[b]) for a, b in graph_edges(xy, self.mission.flock.r_comm_m))
+        if flocking and all(vehicles[i].position_enu_m is not None for i in flocking):
+            # The proximity graph (4) among the flocking vehicles: the same edges as the
+            # log's graph of every measured vehicle, restricted to them.
+            all_edges = (geometry or self._cycle_geometry(views))[2]
+            edges = tuple((a, b) for a, b in all_edges if a in flocking and b in flocking)
         fence = self.mission.fence
         self._snapshot = StationSnapshot(
             t_s=now - self._t0,
@@ -1669,16 +1688,16 @@ class Station:
             r_comm_m=self.mission.flock.r_comm_m,
             min_separation_m=sep,
             tracking_error_m=err,
-            iterations=step.iterations if step else 0,
-            residual=float(step.residual) if step else 0.0,
-            compute_ms=float(step.compute_ms) if step else 0.0,
+            iterations=stats.iterations,
+            residual=stats.residual,
+            compute_ms=stats.compute_ms,
             period_ms=1e3 * self.mission.flock.sample_time_s,
-            fallbacks=int(sum(step.fallback.values())) if step else 0,
+            fallbacks=stats.fallbacks,
             missed_deadlines=self.figures.missed,
             events=tuple(self._recent),
-            separation_bound_m=step.separation_bound_m if step else math.inf,
-            filter_changed=step.filter_counts[0] if step else 0,
-            filter_kept=step.filter_counts[1] if step else 0,
+            separation_bound_m=stats.separation_bound_m,
+            filter_changed=stats.filtered - stats.kept,
+            filter_kept=stats.kept,
             cost_gap=self._last_gap,
             guarantees=tuple(self.guarantees.lines()),
         )
