@@ -65,11 +65,9 @@ Firmware behaviour (simplified, all in vehicle time):
 from __future__ import annotations
 
 import argparse
-import contextlib
 import functools
 import json
 import math
-import queue
 import random
 import select
 import socket
@@ -79,13 +77,13 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
-from typing import Any, ClassVar, Literal, TypeVar
+from typing import ClassVar, Literal, TypeVar
 
 import numpy as np
 
 from groundstation.errors import ConfigError, GroundStationError
+from sim.loop import LoopCalls
 
 ARGUMENTS_SOURCE = "<arguments>"
 DEFAULT_BASE_PORT = 19850
@@ -1435,10 +1433,7 @@ class CrazyflieSimServer:
         self._clock = clock
         self._endpoints: tuple[_Endpoint, ...] = ()
         self._by_name: dict[str, _Endpoint] = {}
-        self._calls: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = queue.SimpleQueue()
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
+        self._calls = LoopCalls(SimCrazyflieError, "server")
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
@@ -1475,15 +1470,13 @@ class CrazyflieSimServer:
     def stop(self) -> None:
         """Stop the loop thread and close every socket (idempotent)."""
         self._stop.set()
-        with contextlib.suppress(OSError):
-            self._wake_w.send(b"\0")
+        self._calls.wake()
         thread = self._thread
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=5.0)
         for endpoint in self._endpoints:
             endpoint.sock.close()
-        self._wake_r.close()
-        self._wake_w.close()
+        self._calls.close()
 
     def __enter__(self) -> CrazyflieSimServer:
         self.start()
@@ -1571,18 +1564,9 @@ class CrazyflieSimServer:
         return endpoint
 
     def _call(self, fn: Callable[[], _T], timeout_s: float = 5.0) -> _T:
-        if threading.current_thread() is self._thread:
-            return fn()
-        if not self.running:
-            raise SimCrazyflieError("server is not running") from self._error
-        future: Future[_T] = Future()
-        self._calls.put((fn, future))
-        with contextlib.suppress(OSError):
-            self._wake_w.send(b"\0")
-        try:
-            return future.result(timeout=timeout_s)
-        except TimeoutError as e:
-            raise SimCrazyflieError("server loop did not answer") from e
+        return self._calls.call(
+            fn, loop=self._thread, running=self.running, cause=self._error, timeout_s=timeout_s
+        )
 
     def _publish(self) -> None:
         self._published = tuple(e.vehicle.snapshot(link_cut=e.cut) for e in self._endpoints)
@@ -1594,30 +1578,21 @@ class CrazyflieSimServer:
             self._error = e
             print(f"sim crazyflie loop died: {e!r}", file=sys.stderr, flush=True)
         finally:
-            while True:
-                try:
-                    _, future = self._calls.get_nowait()
-                except queue.Empty:
-                    break
-                future.set_exception(SimCrazyflieError("server stopped"))
+            self._calls.fail_pending()
 
     def _loop(self) -> None:
         socks: dict[int, _Endpoint] = {e.sock.fileno(): e for e in self._endpoints}
-        wake = self._wake_r.fileno()
+        wake = self._calls.fileno()
         next_step = self._clock()
         while not self._stop.is_set():
             timeout = min(max(0.0, next_step - self._clock()), self._dt_s)
             readable, _, _ = select.select([*socks, wake], [], [], timeout)
             for fd in readable:
                 if fd == wake:
-                    try:
-                        while self._wake_r.recv(4096):
-                            pass
-                    except (BlockingIOError, OSError):
-                        pass
+                    self._calls.drain_wake()
                 else:
                     self._drain(socks[fd])
-            self._run_calls()
+            self._calls.run_pending(self._publish)  # a caller sees its change once answered
             now = self._clock()
             steps = 0
             while now >= next_step and steps < 10:
@@ -1648,28 +1623,6 @@ class CrazyflieSimServer:
             endpoint.peer = (address[0], address[1])
             endpoint.vehicle.receive(data)
             endpoint.flush(self._rng)
-
-    def _run_calls(self) -> None:
-        done: list[tuple[Future[Any], Any, Exception | None]] = []
-        while True:
-            try:
-                fn, future = self._calls.get_nowait()
-            except queue.Empty:
-                break
-            if not future.set_running_or_notify_cancel():
-                continue
-            try:
-                done.append((future, fn(), None))
-            except Exception as e:  # handed to the caller, who re-raises it
-                done.append((future, None, e))
-        if not done:
-            return
-        self._publish()  # a caller sees its change in states() once answered
-        for future, result, error in done:
-            if error is None:
-                future.set_result(result)
-            else:
-                future.set_exception(error)
 
 
 # ====================================================================== command line

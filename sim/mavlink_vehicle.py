@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import enum
 import math
-import queue
 import random
 import select
 import socket
@@ -69,7 +68,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
 from typing import Any, ClassVar, TypeVar
 
@@ -84,6 +82,7 @@ from groundstation.geodesy import (
     geodetic_to_enu,
     ned_to_geodetic,
 )
+from sim.loop import LoopCalls
 
 ARGUMENTS_SOURCE = "<arguments>"
 
@@ -2312,7 +2311,7 @@ class SimFleet:
         self._clock = clock
         self._endpoints: tuple[_Endpoint, ...] = ()
         self._by_sysid: dict[int, _Endpoint] = {}
-        self._calls: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = queue.SimpleQueue()
+        self._calls = LoopCalls(SimVehicleError, "fleet")
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
@@ -2354,11 +2353,13 @@ class SimFleet:
     def stop(self) -> None:
         """Stop the loop thread and close every socket (idempotent)."""
         self._stop.set()
+        self._calls.wake()
         thread = self._thread
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=5.0)
         for endpoint in self._endpoints:
             endpoint.sock.close()
+        self._calls.close()
 
     def __enter__(self) -> SimFleet:
         self.start()
@@ -2445,16 +2446,9 @@ class SimFleet:
         return endpoint
 
     def _call(self, fn: Callable[[], _T], timeout_s: float = 5.0) -> _T:
-        if threading.current_thread() is self._thread:
-            return fn()
-        if not self.running:
-            raise SimVehicleError("fleet is not running") from self._error
-        future: Future[_T] = Future()
-        self._calls.put((fn, future))
-        try:
-            return future.result(timeout=timeout_s)
-        except TimeoutError as e:
-            raise SimVehicleError("fleet loop did not answer") from e
+        return self._calls.call(
+            fn, loop=self._thread, running=self.running, cause=self._error, timeout_s=timeout_s
+        )
 
     def _run(self) -> None:
         try:
@@ -2463,22 +2457,21 @@ class SimFleet:
             self._error = e
             print(f"sim fleet loop died: {e!r}", file=sys.stderr, flush=True)
         finally:
-            while True:
-                try:
-                    _, future = self._calls.get_nowait()
-                except queue.Empty:
-                    break
-                future.set_exception(SimVehicleError("fleet stopped"))
+            self._calls.fail_pending()
 
     def _loop(self) -> None:
         socks = {e.sock.fileno(): e for e in self._endpoints}
+        wake = self._calls.fileno()
         next_step = self._clock()
         while not self._stop.is_set():
             timeout = min(max(0.0, next_step - self._clock()), self._dt_s)
-            readable, _, _ = select.select(list(socks), [], [], timeout)
+            readable, _, _ = select.select([*socks, wake], [], [], timeout)
             for fd in readable:
-                self._drain(socks[fd])
-            self._run_calls()
+                if fd == wake:
+                    self._calls.drain_wake()
+                else:
+                    self._drain(socks[fd])
+            self._calls.run_pending()
             now = self._clock()
             steps = 0
             while now >= next_step and steps < 10:
@@ -2510,19 +2503,6 @@ class SimFleet:
             for reply in result.reply_to_sender:
                 endpoint.send(reply, (address[0], address[1]))
             endpoint.flush()
-
-    def _run_calls(self) -> None:
-        while True:
-            try:
-                fn, future = self._calls.get_nowait()
-            except queue.Empty:
-                return
-            if not future.set_running_or_notify_cancel():
-                continue
-            try:
-                future.set_result(fn())
-            except Exception as e:  # handed to the caller, who re-raises it
-                future.set_exception(e)
 
 
 __all__ = [

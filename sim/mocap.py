@@ -34,11 +34,9 @@ back), the frame rate, a pause.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import functools
 import json
 import math
-import queue
 import select
 import socket
 import struct
@@ -47,13 +45,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
 from groundstation.errors import ConfigError, GroundStationError
+from sim.loop import LoopCalls
 
 if TYPE_CHECKING:
     from sim.crazyflie import CrazyflieSimServer
@@ -513,10 +511,7 @@ class SimMocapServer:
         self._subscribers: dict[Address, _Subscriber] = {}
         self._fixed: dict[Address, _Subscriber] = {}
         self._held: deque[_Held] = deque()
-        self._calls: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = queue.SimpleQueue()
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
+        self._calls = LoopCalls(SimMocapError, "mocap server")
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
@@ -548,15 +543,13 @@ class SimMocapServer:
     def stop(self) -> None:
         """Stop the loop thread and close the socket (idempotent)."""
         self._stop.set()
-        with contextlib.suppress(OSError):
-            self._wake_w.send(b"\0")
+        self._calls.wake()
         thread = self._thread
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=5.0)
         if self._sock is not None:
             self._sock.close()
-        self._wake_r.close()
-        self._wake_w.close()
+        self._calls.close()
 
     def __enter__(self) -> SimMocapServer:
         self.start()
@@ -653,18 +646,9 @@ class SimMocapServer:
         )
 
     def _call(self, fn: Callable[[], _T], timeout_s: float = 5.0) -> _T:
-        if threading.current_thread() is self._thread:
-            return fn()
-        if not self.running:
-            raise SimMocapError("mocap server is not running") from self._error
-        future: Future[_T] = Future()
-        self._calls.put((fn, future))
-        with contextlib.suppress(OSError):
-            self._wake_w.send(b"\0")
-        try:
-            return future.result(timeout=timeout_s)
-        except TimeoutError as e:
-            raise SimMocapError("mocap loop did not answer") from e
+        return self._calls.call(
+            fn, loop=self._thread, running=self.running, cause=self._error, timeout_s=timeout_s
+        )
 
     def _run(self) -> None:
         try:
@@ -673,29 +657,22 @@ class SimMocapServer:
             self._error = e
             print(f"sim mocap loop died: {e!r}", file=sys.stderr, flush=True)
         finally:
-            while True:
-                try:
-                    _, future = self._calls.get_nowait()
-                except queue.Empty:
-                    break
-                future.set_exception(SimMocapError("mocap server stopped"))
+            self._calls.fail_pending()
 
     def _loop(self) -> None:
         assert self._sock is not None
         sock_fd = self._sock.fileno()
-        wake_fd = self._wake_r.fileno()
+        wake_fd = self._calls.fileno()
         next_frame = self._clock()
         while not self._stop.is_set():
             now = self._clock()
             wake = next_frame if not self._held else min(next_frame, self._held[0].due_s)
             readable, _, _ = select.select([sock_fd, wake_fd], [], [], max(0.0, wake - now))
             if wake_fd in readable:
-                with contextlib.suppress(BlockingIOError, OSError):
-                    while self._wake_r.recv(4096):
-                        pass
+                self._calls.drain_wake()
             if sock_fd in readable:
                 self._receive_requests()
-            self._run_calls()
+            self._calls.run_pending()
             now = self._clock()
             if now >= next_frame:
                 if not self._paused:
@@ -751,19 +728,6 @@ class SimMocapServer:
                     sub.last_seen_s = self._clock()
             else:
                 self._subscribers.pop(peer, None)
-
-    def _run_calls(self) -> None:
-        while True:
-            try:
-                fn, future = self._calls.get_nowait()
-            except queue.Empty:
-                return
-            if not future.set_running_or_notify_cancel():
-                continue
-            try:
-                future.set_result(fn())
-            except Exception as e:  # handed to the caller, who re-raises it
-                future.set_exception(e)
 
 
 def _positive_rate(rate_hz: float) -> float:
