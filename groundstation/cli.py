@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from collections.abc import Sequence
@@ -117,6 +118,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     err = _console(stderr=True)
     sc = resolve_scenario(args.scenario)
     sc = with_overrides(sc, steps=args.steps, seed=args.seed, epsilon=args.epsilon, rho=args.rho)
+    if args.no_safety_filter:
+        sc = dataclasses.replace(sc, admm=dataclasses.replace(sc.admm, safety_filter=False))
     if args.controller == "dmpc":
         for w in paper_warnings(sc.flock, sc.admm):
             err.print(f"[bold]warning:[/bold] {w}")
@@ -171,12 +174,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             gaps.close()
         if writer is not None:
             writer.close()
+    # The floor a run is held to: with the safety filter the executed steps keep r_n by
+    # construction (docs/paper-notes.md, "Separation by committed plans"); the paper's
+    # controller alone promises r_n − α (Lemma 1, (14)); the baselines r_n.
     alpha = lemma1_bounds(DoubleIntegrator(sc.flock.dim, sc.flock.sample_time_s), sc.admm.epsilon)
+    relaxed = ctrl.name == "dmpc" and not sc.admm.safety_filter
     out.print(
         summary_table(
-            result,
-            alpha.alpha_m if ctrl.name == "dmpc" else 0.0,
-            gaps=found if gaps is not None else None,
+            result, alpha.alpha_m if relaxed else 0.0, gaps=found if gaps is not None else None
         )
     )
     if args.log is not None:
@@ -574,6 +579,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="override the random placement seed")
     p.add_argument("--epsilon", type=float, default=None, help="override the ADMM ε of (12)")
     p.add_argument("--rho", type=float, default=None, help="override the ADMM penalty ρ of (10)")
+    p.add_argument(
+        "--no-safety-filter",
+        action="store_true",
+        help="the paper's controller alone (admm.safety_filter = false): held to r_n − α, not r_n",
+    )
     p.add_argument("--log", type=Path, default=None, help="write the run as an MCAP file")
     p.add_argument("--plots", type=Path, default=None, help="write Figs. 1-5 into this folder")
     p.add_argument(

@@ -36,8 +36,15 @@ def test_simulate_dmpc_warns_about_the_papers_contradictions(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     assert main(["simulate", "paper", "--steps", "2"]) == 0
-    err = capsys.readouterr().err
+    captured = capsys.readouterr()
+    err = captured.err
     assert "Lemma 1" in err and "η1" in err
+    # With the safety filter (the default) the run is held to r_n itself, not r_n − α.
+    row = next(line for line in captured.out.splitlines() if "min separation [m]" in line)
+    assert ">= 5.000" in row
+    assert main(["simulate", "paper", "--steps", "2", "--no-safety-filter"]) == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if "min separation" in line)
+    assert ">= 4.499" in row  # the paper's controller alone: r_n − α, α = 0.5006 m at ε = 0.5
     assert "Assumption 2" in err
 
 
