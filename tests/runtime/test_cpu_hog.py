@@ -19,7 +19,7 @@ import pytest
 from tests.runtime.conftest import fly, make_mission, mission_data, sitl
 from tests.runtime.test_experiment_flight import _min_distances, experiment, fly_experiment
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.cpu_hog]  # runs alone: tests/conftest.py
 
 _HOG = "import time\nend = time.monotonic() + 300.0\nwhile time.monotonic() < end:\n    pass\n"
 
