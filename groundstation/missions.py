@@ -95,7 +95,6 @@ from groundstation.safety.monitors import KINDS, Action, InterlockConfig
 from groundstation.safety.preflight import PARAMETER_NAME, ParameterRequirements, ParameterRule
 
 ACTIONS = ("connect", "prearm", "arm", "takeoff", "flock", "land")
-BRIDGES = tuple(BRIDGE_KINDS)  # bridges/kinds.py, the registry
 AUTOPILOTS = autopilots()
 POSE_SOURCES = ("mavlink", "mocap")
 MOCAP_SYSTEMS = ("sim", "vicon", "optitrack", "qualisys", "vrpn", "mock")

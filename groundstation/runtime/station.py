@@ -1587,7 +1587,7 @@ class Station:
         pos, vel, e = geometry
         inputs = np.array([v.last_input for v in self._vehicles], dtype=float).reshape(-1, 2)
         stats = self._step_stats(step)
-        changed, kept, relaxed = step.filter_counts if step else (0, 0, 0)
+        changed, kept, relaxed = stats.filtered - stats.kept, stats.kept, stats.relaxed
         mask = np.array([bool(step and step.fallback.get(v.index, False)) for v in self._vehicles])
         record = StepRecord(
             k=self._cycle_k,

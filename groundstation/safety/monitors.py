@@ -627,14 +627,16 @@ class SafetySupervisor:
                 continue
             tel = view.telemetry
             airborne = view.flying or (tel.armed and not tel.landed)
+            pose = tel.pose
+            # A pose the pose-loss monitor would refuse (none, non-finite, too old) is not
+            # where the vehicle is: it is left out, as that monitor acts on the vehicle.
             if (
                 airborne
-                and tel.pose is not None
-                and pose_finite(tel.pose)
-                and now_s - tel.pose.time_s <= cfg.pose_timeout_s
+                and pose is not None
+                and self._pose_problem(now_s, pose, cfg.pose_timeout_s, "") is None
             ):
                 ids.append(vehicle_id)
-                positions.append(tel.pose.position_enu_m)
+                positions.append(pose.position_enu_m)
         out = []
         for vehicle_id, distance, other in _closest_pairs(ids, positions):
             if distance < cfg.min_separation_m:

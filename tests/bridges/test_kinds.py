@@ -9,13 +9,13 @@ import pytest
 
 from bridges.kinds import BRIDGE_KINDS, BridgeKind, BridgeSettings, bridge_kind, register
 from groundstation.errors import ConfigError
-from groundstation.missions import BRIDGES, mission_from_mapping
+from groundstation.missions import mission_from_mapping
 from groundstation.runtime.compose import make_bridges
 from tests.runtime.conftest import ROOT
 
 
 def test_the_registry_names_each_kind_the_loader_accepts() -> None:
-    assert BRIDGES == tuple(BRIDGE_KINDS) == ("mavlink", "crazyflie")
+    assert tuple(BRIDGE_KINDS) == ("mavlink", "crazyflie")
     assert bridge_kind("mavlink").sysid_required and bridge_kind("mavlink").geodetic
     assert bridge_kind("crazyflie").address_ok("radio://0/80/2M/E7E7E7E701")
     assert not bridge_kind("crazyflie").address_ok("udpout:127.0.0.1:14550")
