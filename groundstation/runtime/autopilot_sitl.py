@@ -110,6 +110,9 @@ MONITOR_SYSID = 250
 """The monitor's MAVLink system id: not a GCS id (ArduPilot's GCS failsafe listens to
 255; the monitor sends no heartbeat at all), so it never keeps a failsafe from firing."""
 MONITOR_COMPID = 191
+MONITOR_HEAR_OUT_S = 1.5
+"""How long closing a fleet waits for a monitor that still reads its vehicle armed: one
+heartbeat period and a half (see :meth:`AutopilotFleet.close`)."""
 
 # Messages the monitor asks for, Hz (its own link; the station's requests are its own).
 _MONITOR_STREAMS_HZ = {
@@ -1630,8 +1633,20 @@ class AutopilotFleet:
         return None
 
     def close(self) -> dict[str, int | None]:
-        """End every instance (idempotent); their exit codes by vehicle id."""
+        """End every instance (idempotent); their exit codes by vehicle id.
+
+        A monitor that still reads its vehicle armed is first given up to
+        :data:`MONITOR_HEAR_OUT_S` to hear otherwise: the station may have seen the
+        disarm on its own link up to a heartbeat period sooner (an autopilot sends each
+        MAVLink link its 1 Hz heartbeat on a phase of its own; 0.8 s apart measured on
+        PX4 1.16), and the monitor's record is the autopilot's word on how it ended.
+        """
         codes: dict[str, int | None] = {}
+        deadline = time.monotonic() + MONITOR_HEAR_OUT_S
+        while time.monotonic() < deadline and any(
+            m.monitor is not None and m.monitor.report.armed for m in self._members
+        ):
+            time.sleep(0.05)
         for m in self._members:
             if m.monitor is not None:
                 m.monitor.stop()
