@@ -69,21 +69,18 @@ import functools
 import json
 import math
 import random
-import select
-import socket
 import struct
 import sys
-import threading
 import time
 import zlib
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
-from typing import ClassVar, Literal, TypeVar
+from dataclasses import asdict, dataclass
+from typing import ClassVar, Literal
 
 import numpy as np
 
 from groundstation.errors import ConfigError, GroundStationError
-from sim.loop import LoopCalls
+from sim.udp import Address, UdpLink, VehicleServer
 
 ARGUMENTS_SOURCE = "<arguments>"
 DEFAULT_BASE_PORT = 19850
@@ -1354,47 +1351,15 @@ class SimCrazyflie:
 
 # ====================================================================== the server
 
-Address = tuple[str, int]
-_T = TypeVar("_T")
 
-
-@dataclass(slots=True)
-class _Endpoint:
-    vehicle: SimCrazyflie
-    sock: socket.socket
-    peer: Address | None = None
-    cut: bool = False
-    loss: float = 0.0
-    counts: dict[str, int] = field(
-        default_factory=lambda: {"datagrams_in": 0, "datagrams_out": 0, "dropped": 0, "errors": 0}
-    )
-
-    def flush(self, rng: random.Random) -> None:
-        packets = self.vehicle.pop_outgoing()
-        if self.peer is None or self.cut:
-            self.counts["dropped"] += len(packets)
-            return
-        for data in packets:
-            if self.loss and rng.random() < self.loss:
-                self.counts["dropped"] += 1
-                continue
-            try:
-                self.sock.sendto(data, self.peer)
-                self.counts["datagrams_out"] += 1
-            except OSError:
-                self.counts["errors"] += 1
-
-
-_MAX_DATAGRAMS_PER_WAKE = 256
-
-
-class CrazyflieSimServer:
+class CrazyflieSimServer(VehicleServer[str, SimCrazyflie]):
     """N simulated Crazyflies, each on its own UDP socket on 127.0.0.1, one loop thread.
 
     Vehicle i binds ``base_port + i`` (an ephemeral port each if ``base_port`` is 0) and
     answers the address of the last datagram it received; connect with
     ``udp://127.0.0.1:PORT`` (:attr:`uris`). Every public method is safe to call from
-    any thread.
+    any thread; the link faults (:meth:`cut`, :meth:`restore`, :meth:`set_packet_loss`)
+    are :class:`~sim.udp.VehicleServer`'s, by name.
 
     Args:
         configs: One config per vehicle; names must be distinct.
@@ -1421,79 +1386,21 @@ class CrazyflieSimServer:
         names = [c.name for c in configs]
         if len(set(names)) != len(names):
             raise ConfigError(ARGUMENTS_SOURCE, "crazyflie.name", f"duplicate names {names}")
-        if isinstance(base_port, bool) or not isinstance(base_port, int):
-            raise ConfigError(ARGUMENTS_SOURCE, "base_port", "must be an integer")
-        if base_port != 0 and not 1024 <= base_port <= 65535 - len(configs) + 1:
-            raise ConfigError(ARGUMENTS_SOURCE, "base_port", f"out of range: {base_port}")
+        super().__init__(
+            names,
+            key_name="name",
+            base_port=base_port,
+            physics_rate_hz=_positive(physics_rate_hz, "physics_rate_hz"),
+            max_datagram_bytes=4096,
+            seed=seed,
+            error=SimCrazyflieError,
+            name="server",
+            thread_name="sim-crazyflie",
+            clock=clock,
+        )
         self._configs = tuple(configs)
-        self._base_port = base_port
-        self._dt_s = 1.0 / _positive(physics_rate_hz, "physics_rate_hz")
-        self._rng = random.Random(seed)
         self._seed = seed
-        self._clock = clock
-        self._endpoints: tuple[_Endpoint, ...] = ()
-        self._by_name: dict[str, _Endpoint] = {}
-        self._calls = LoopCalls(SimCrazyflieError, "server")
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
         self._published: tuple[CrazyflieState, ...] = ()
-
-    # ------------------------------------------------------------------ lifecycle
-
-    def start(self) -> None:
-        """Bind every socket and start the loop thread.
-
-        Raises:
-            OSError: If a port cannot be bound (nothing is left open then).
-            SimCrazyflieError: If already started.
-        """
-        if self._thread is not None:
-            raise SimCrazyflieError("server already started")
-        endpoints: list[_Endpoint] = []
-        try:
-            for i, config in enumerate(self._configs):
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                endpoints.append(_Endpoint(SimCrazyflie(config, seed=self._seed + i), sock))
-                sock.bind(("127.0.0.1", 0 if self._base_port == 0 else self._base_port + i))
-                sock.setblocking(False)
-        except OSError:
-            for endpoint in endpoints:
-                endpoint.sock.close()
-            raise
-        self._endpoints = tuple(endpoints)
-        self._by_name = {e.vehicle.name: e for e in endpoints}
-        self._publish()
-        self._thread = threading.Thread(target=self._run, name="sim-crazyflie", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop the loop thread and close every socket (idempotent)."""
-        self._stop.set()
-        self._calls.wake()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
-        for endpoint in self._endpoints:
-            endpoint.sock.close()
-        self._calls.close()
-
-    def __enter__(self) -> CrazyflieSimServer:
-        self.start()
-        return self
-
-    def __exit__(self, *_: object) -> None:
-        self.stop()
-
-    @property
-    def running(self) -> bool:
-        """Whether the loop thread is alive."""
-        return self._thread is not None and self._thread.is_alive()
-
-    @property
-    def error(self) -> BaseException | None:
-        """The exception that ended the loop thread, if one did."""
-        return self._error
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -1503,7 +1410,7 @@ class CrazyflieSimServer:
     @property
     def uris(self) -> tuple[str, ...]:
         """cflib URIs (``udp://127.0.0.1:PORT``) of every vehicle, in order (after start)."""
-        return tuple(f"udp://127.0.0.1:{e.sock.getsockname()[1]}" for e in self._endpoints)
+        return tuple(f"udp://127.0.0.1:{link.port}" for link in self._links)
 
     # ------------------------------------------------------------------ state, faults
 
@@ -1517,112 +1424,35 @@ class CrazyflieSimServer:
         Raises:
             ConfigError: No such vehicle.
         """
-        self._endpoint(name)
+        self._link(name)
         return next(s for s in self._published if s.name == name)
-
-    def cut(self, name: str) -> None:
-        """Drop all traffic of vehicle ``name`` both ways (link loss)."""
-        endpoint = self._endpoint(name)
-        self._call(lambda: setattr(endpoint, "cut", True))
-
-    def restore(self, name: str) -> None:
-        """Undo :meth:`cut`."""
-        endpoint = self._endpoint(name)
-        self._call(lambda: setattr(endpoint, "cut", False))
-
-    def set_packet_loss(self, name: str, fraction: float) -> None:
-        """Drop each outgoing packet of vehicle ``name`` with probability ``fraction``."""
-        value = float(fraction)
-        if not (math.isfinite(value) and 0.0 <= value <= 1.0):
-            raise ConfigError(ARGUMENTS_SOURCE, "loss", f"must be in [0, 1], got {fraction!r}")
-        endpoint = self._endpoint(name)
-        self._call(lambda: setattr(endpoint, "loss", value))
 
     def set_battery_voltage(self, name: str, volts: float) -> None:
         """Set the battery voltage of vehicle ``name`` (V)."""
-        endpoint = self._endpoint(name)
-        self._call(lambda: endpoint.vehicle.set_battery_voltage(volts))
+        vehicle = self._link(name).vehicle
+        self._call(lambda: vehicle.set_battery_voltage(volts))
 
     def push(self, name: str, accel_mps2: Sequence[float]) -> None:
         """Set a constant disturbance acceleration (world, m/s²) on vehicle ``name``."""
-        endpoint = self._endpoint(name)
+        vehicle = self._link(name).vehicle
         accel = tuple(accel_mps2)
-        self._call(lambda: endpoint.vehicle.set_push(accel))
+        self._call(lambda: vehicle.set_push(accel))
 
     def reboot(self, name: str) -> None:
         """Power-cycle vehicle ``name`` (clears a lock; the client must reconnect)."""
-        endpoint = self._endpoint(name)
-        self._call(endpoint.vehicle.reboot)
+        self._call(self._link(name).vehicle.reboot)
 
     # ------------------------------------------------------------------ internals
 
-    def _endpoint(self, name: str) -> _Endpoint:
-        endpoint = self._by_name.get(name)
-        if endpoint is None:
-            known = sorted(self._by_name) or [c.name for c in self._configs]
-            raise ConfigError(ARGUMENTS_SOURCE, "name", f"no vehicle {name!r} (have {known})")
-        return endpoint
+    def _new_vehicle(self, index: int) -> SimCrazyflie:
+        return SimCrazyflie(self._configs[index], seed=self._seed + index)
 
-    def _call(self, fn: Callable[[], _T], timeout_s: float = 5.0) -> _T:
-        return self._calls.call(
-            fn, loop=self._thread, running=self.running, cause=self._error, timeout_s=timeout_s
-        )
+    def _deliver(self, link: UdpLink[SimCrazyflie], data: bytes, sender: Address) -> None:
+        link.peer = sender
+        link.vehicle.receive(data)
 
     def _publish(self) -> None:
-        self._published = tuple(e.vehicle.snapshot(link_cut=e.cut) for e in self._endpoints)
-
-    def _run(self) -> None:
-        try:
-            self._loop()
-        except BaseException as e:  # kept in .error and reported, never swallowed
-            self._error = e
-            print(f"sim crazyflie loop died: {e!r}", file=sys.stderr, flush=True)
-        finally:
-            self._calls.fail_pending()
-
-    def _loop(self) -> None:
-        socks: dict[int, _Endpoint] = {e.sock.fileno(): e for e in self._endpoints}
-        wake = self._calls.fileno()
-        next_step = self._clock()
-        while not self._stop.is_set():
-            timeout = min(max(0.0, next_step - self._clock()), self._dt_s)
-            readable, _, _ = select.select([*socks, wake], [], [], timeout)
-            for fd in readable:
-                if fd == wake:
-                    self._calls.drain_wake()
-                else:
-                    self._drain(socks[fd])
-            self._calls.run_pending(self._publish)  # a caller sees its change once answered
-            now = self._clock()
-            steps = 0
-            while now >= next_step and steps < 10:
-                for endpoint in self._endpoints:
-                    endpoint.vehicle.step(self._dt_s)
-                next_step += self._dt_s
-                steps += 1
-            if now - next_step > 0.1:
-                next_step = now  # far behind (a stalled machine): drop time, do not burst
-            for endpoint in self._endpoints:
-                endpoint.flush(self._rng)
-            if steps:
-                self._publish()
-
-    def _drain(self, endpoint: _Endpoint) -> None:
-        for _ in range(_MAX_DATAGRAMS_PER_WAKE):
-            try:
-                data, address = endpoint.sock.recvfrom(4096)
-            except BlockingIOError:
-                return
-            except OSError:
-                endpoint.counts["errors"] += 1
-                continue
-            endpoint.counts["datagrams_in"] += 1
-            if endpoint.cut:
-                endpoint.counts["dropped"] += 1
-                continue
-            endpoint.peer = (address[0], address[1])
-            endpoint.vehicle.receive(data)
-            endpoint.flush(self._rng)
+        self._published = tuple(link.vehicle.snapshot(link_cut=link.cut) for link in self._links)
 
 
 # ====================================================================== command line

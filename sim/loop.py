@@ -1,24 +1,40 @@
-"""Calls onto a simulator's loop thread: what the simulated fleet, the simulated
-Crazyflies and the simulated mocap stream share.
+"""A simulator's loop thread: what the simulated fleet, the simulated Crazyflies and the
+simulated mocap stream share.
 
-Each simulator owns its state on one loop thread. Other threads (the fault-injection
-commands, a test) act on it only through :meth:`LoopCalls.call`, which queues the
-function for the loop, wakes it through a socket pair that its ``select`` watches, and
-waits for the answer. The loop runs what is queued with :meth:`LoopCalls.run_pending`
-and, when it ends, fails what is left with :meth:`LoopCalls.fail_pending`.
+Each simulator owns its state on one loop thread. :class:`SimLoop` is that thread: it
+starts and stops it, keeps the exception that ended it, and turns its loop (wait in
+``select`` for a socket or a call, read what came, run the calls, then the simulator's
+timed work at the clock's now). A simulator names its sockets and its timed work; the
+rest is written once here. A test may instead :meth:`~SimLoop.open` it without a thread
+and turn the loop by hand (:meth:`~SimLoop.run_once`) on a clock it steps itself.
+
+Other threads (the fault-injection commands, a test) act on a simulator only through
+:meth:`LoopCalls.call`, which queues the function for the loop, wakes it through a
+socket pair that its ``select`` watches, and waits for the answer. The loop runs what is
+queued with :meth:`LoopCalls.run_pending` and, when it ends, fails what is left with
+:meth:`LoopCalls.fail_pending`. :class:`FixedStep` is the schedule of a physics step of
+fixed length on that clock.
 """
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import queue
+import select
 import socket
+import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future
-from typing import Any, TypeVar
+from typing import Any, Self, TypeVar
 
-__all__ = ["LoopCalls"]
+__all__ = ["MAX_CATCH_UP_STEPS", "FixedStep", "LoopCalls", "SimLoop"]
+
+MAX_CATCH_UP_STEPS = 10
+"""The most physics steps one turn of a loop runs to catch up with its clock."""
+DROP_BEHIND_S = 0.1
+"""A loop further behind its clock than this drops the time instead of bursting."""
 
 _T = TypeVar("_T")
 
@@ -130,3 +146,206 @@ class LoopCalls:
         """Close the wake pipe."""
         self._wake_r.close()
         self._wake_w.close()
+
+
+class FixedStep:
+    """The schedule of a physics step of fixed length ``dt_s`` on a clock (seconds).
+
+    Steps fall on the grid t0 + k dt. A loop asks how long it may wait for the next one
+    (:meth:`wait_s`) and, when it wakes, how many are due (:meth:`due`): at most
+    :data:`MAX_CATCH_UP_STEPS` at once, and a loop left more than
+    :data:`DROP_BEHIND_S` behind (a stalled machine) drops that time instead of
+    bursting through it. Pure: it reads no clock.
+
+    Args:
+        dt_s: Step length, s (positive).
+        start_s: Time of the first step, s.
+    """
+
+    def __init__(self, dt_s: float, start_s: float) -> None:
+        self.dt_s = dt_s
+        self._next_s = start_s
+
+    def wait_s(self, now_s: float) -> float:
+        """How long a loop may wait at ``now_s`` (never beyond one step)."""
+        return min(max(0.0, self._next_s - now_s), self.dt_s)
+
+    def due(self, now_s: float) -> int:
+        """How many steps to run at ``now_s``; the schedule moves past them."""
+        steps = 0
+        while now_s >= self._next_s and steps < MAX_CATCH_UP_STEPS:
+            self._next_s += self.dt_s
+            steps += 1
+        if now_s - self._next_s > DROP_BEHIND_S:
+            self._next_s = now_s  # far behind: drop time, do not burst
+        return steps
+
+
+class SimLoop(abc.ABC):
+    """One simulator's loop thread: its lifecycle, the calls onto it, and its loop.
+
+    A subclass binds and closes its sockets (:meth:`_open`, :meth:`_close`), names the
+    descriptors to read (:meth:`_readers`), how long to wait (:meth:`_timeout_s`) and
+    its timed work (:meth:`_tick`), and may publish a snapshot (:meth:`_publish`).
+    Every public method is safe to call from any thread.
+
+    Args:
+        error: The simulator's error type (already started, not running, no answer).
+        name: What the messages call it (``"fleet"``, ``"mocap server"``).
+        thread_name: The loop thread's name (``"sim-fleet"``).
+        clock: Monotonic clock in seconds that paces the loop.
+    """
+
+    def __init__(
+        self,
+        *,
+        error: type[Exception],
+        name: str,
+        thread_name: str,
+        clock: Callable[[], float],
+    ) -> None:
+        self._error_type = error
+        self._name = name
+        self._thread_name = thread_name
+        self._clock = clock
+        self._calls = LoopCalls(error, name)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._by_hand = False
+        self._error: BaseException | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Bind the sockets and start the loop thread.
+
+        Raises:
+            OSError: If a socket cannot be bound (nothing is left open then).
+            The simulator's error: If it was already started.
+        """
+        self._claim()
+        self._thread = threading.Thread(target=self._run, name=self._thread_name, daemon=True)
+        self._thread.start()
+
+    def open(self) -> None:
+        """Bind the sockets without a loop thread: the calling thread turns the loop by
+        hand with :meth:`run_once` (a test on a clock it steps itself).
+
+        Raises:
+            OSError: If a socket cannot be bound (nothing is left open then).
+            The simulator's error: If it was already started.
+        """
+        self._claim()
+        self._thread = threading.current_thread()
+        self._by_hand = True
+
+    def run_once(self, timeout_s: float = 0.0) -> None:
+        """One turn of the loop, on the thread that :meth:`open` ed it.
+
+        Waits at most ``timeout_s`` (real seconds) for a datagram or a call, handles
+        what came, runs the calls, then the timed work at the clock's now.
+
+        Raises:
+            The simulator's error: Not opened by hand on this thread, or stopped.
+        """
+        if not self._by_hand or threading.current_thread() is not self._thread:
+            raise self._error_type(f"{self._name} is not stepped by hand on this thread")
+        if self._stop.is_set():
+            raise self._error_type(f"{self._name} stopped")
+        readers = self._readers()
+        self._turn(readers, [*readers, self._calls.fileno()], timeout_s)
+
+    def stop(self) -> None:
+        """Stop the loop thread and close the sockets (idempotent)."""
+        self._stop.set()
+        self._calls.wake()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=5.0)
+        self._close()
+        self._calls.close()
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        """Whether the loop runs (its thread is alive; by hand: until stopped)."""
+        if self._thread is None:
+            return False
+        if self._by_hand:
+            return not self._stop.is_set()
+        return self._thread.is_alive()
+
+    @property
+    def error(self) -> BaseException | None:
+        """The exception that ended the loop thread, if one did."""
+        return self._error
+
+    # ------------------------------------------------------------------ the subclass's part
+
+    @abc.abstractmethod
+    def _open(self) -> None:
+        """Bind the sockets (before the loop runs; on OSError leave nothing open)."""
+
+    @abc.abstractmethod
+    def _close(self) -> None:
+        """Close the sockets (idempotent; also when never opened)."""
+
+    @abc.abstractmethod
+    def _readers(self) -> Mapping[int, Callable[[], None]]:
+        """The descriptors to watch, each with what to do when it is readable."""
+
+    @abc.abstractmethod
+    def _timeout_s(self, now_s: float) -> float:
+        """How long the loop may wait at ``now_s`` before its timed work is due."""
+
+    @abc.abstractmethod
+    def _tick(self, now_s: float) -> None:
+        """The timed work, once per turn, at ``now_s`` (after the calls)."""
+
+    def _publish(self) -> None:  # noqa: B027 (an optional hook: most publish nothing)
+        """Publish a snapshot for readers on other threads (after calls, before their
+        callers hear back); nothing by default."""
+
+    # ------------------------------------------------------------------ internals
+
+    def _call(self, fn: Callable[[], _T], timeout_s: float = 5.0) -> _T:
+        return self._calls.call(
+            fn, loop=self._thread, running=self.running, cause=self._error, timeout_s=timeout_s
+        )
+
+    def _claim(self) -> None:
+        if self._thread is not None:
+            raise self._error_type(f"{self._name} already started")
+        self._open()
+
+    def _run(self) -> None:
+        try:
+            readers = self._readers()
+            descriptors = [*readers, self._calls.fileno()]
+            while not self._stop.is_set():
+                self._turn(readers, descriptors, self._timeout_s(self._clock()))
+        except BaseException as e:  # kept in .error and reported, never swallowed
+            self._error = e
+            label = self._thread_name.replace("-", " ")
+            print(f"{label} loop died: {e!r}", file=sys.stderr, flush=True)
+        finally:
+            self._calls.fail_pending()
+
+    def _turn(
+        self, readers: Mapping[int, Callable[[], None]], descriptors: list[int], timeout_s: float
+    ) -> None:
+        wake = self._calls.fileno()
+        readable, _, _ = select.select(descriptors, [], [], timeout_s)
+        for fd in readable:
+            if fd == wake:
+                self._calls.drain_wake()
+            else:
+                readers[fd]()
+        self._calls.run_pending(self._publish)  # a caller sees its change once answered
+        self._tick(self._clock())

@@ -60,16 +60,12 @@ from __future__ import annotations
 import enum
 import math
 import random
-import select
-import socket
 import struct
-import sys
-import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
-from typing import Any, ClassVar, TypeVar
+from dataclasses import asdict, dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -82,7 +78,7 @@ from groundstation.geodesy import (
     geodetic_to_enu,
     ned_to_geodetic,
 )
-from sim.loop import LoopCalls
+from sim.udp import Address, LinkCounts, UdpLink, VehicleServer
 
 ARGUMENTS_SOURCE = "<arguments>"
 
@@ -2154,26 +2150,6 @@ def _tuple3(values: np.ndarray) -> tuple[float, float, float]:
 
 # ====================================================================== the fleet
 
-Address = tuple[str, int]
-_T = TypeVar("_T")
-
-
-@dataclass(frozen=True, slots=True)
-class LinkCounts:
-    """What one vehicle's UDP endpoint did.
-
-    Attributes:
-        datagrams_in: Datagrams received (also those dropped while cut).
-        datagrams_out: Datagrams sent (to the peer and the fixed outputs).
-        dropped_while_cut: Datagrams dropped in either direction while cut.
-        socket_errors: Failed sends or receives (e.g. ICMP port unreachable).
-    """
-
-    datagrams_in: int = 0
-    datagrams_out: int = 0
-    dropped_while_cut: int = 0
-    socket_errors: int = 0
-
 
 @dataclass(frozen=True, slots=True)
 class FleetVehicleState:
@@ -2210,61 +2186,27 @@ class FleetVehicleState:
         return out
 
 
-_LINK_NAMES: tuple[str, ...] = tuple(LinkCounts.__dataclass_fields__)
+def _link_state(link: UdpLink[SimVehicle]) -> FleetVehicleState:
+    return FleetVehicleState(
+        sysid=link.vehicle.sysid,
+        port=link.port,
+        peer=link.peer,
+        outputs=link.outputs,
+        link_cut=link.cut,
+        link=link.counts(),
+        vehicle=link.vehicle.snapshot(),
+    )
 
 
-@dataclass(slots=True)
-class _Endpoint:
-    vehicle: SimVehicle
-    sock: socket.socket
-    outputs: tuple[Address, ...]
-    peer: Address | None = None
-    cut: bool = False
-    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_LINK_NAMES, 0))
-
-    def send(self, data: bytes, address: Address) -> None:
-        try:
-            self.sock.sendto(data, address)
-            self.counts["datagrams_out"] += 1
-        except OSError:
-            self.counts["socket_errors"] += 1
-
-    def flush(self) -> None:
-        frames = self.vehicle.pop_outgoing()
-        if not frames:
-            return
-        if self.cut:
-            self.counts["dropped_while_cut"] += len(frames)
-            return
-        destinations = ([self.peer] if self.peer is not None else []) + [
-            out for out in self.outputs if out != self.peer
-        ]
-        for data in frames:
-            for address in destinations:
-                self.send(data, address)
-
-    def state(self) -> FleetVehicleState:
-        return FleetVehicleState(
-            sysid=self.vehicle.sysid,
-            port=self.sock.getsockname()[1],
-            peer=self.peer,
-            outputs=self.outputs,
-            link_cut=self.cut,
-            link=LinkCounts(**self.counts),
-            vehicle=self.vehicle.snapshot(),
-        )
-
-
-_MAX_DATAGRAMS_PER_WAKE = 256
-
-
-class SimFleet:
+class SimFleet(VehicleServer[int, SimVehicle]):
     """N simulated vehicles, each on its own UDP socket, stepped by one loop thread.
 
     Vehicle i binds 127.0.0.1:(base_port + i) (an ephemeral port each if base_port is
     0). It sends everything to the peer that last sent it an accepted message (so a
     client connects with ``udpout:127.0.0.1:PORT`` and speaks first, e.g. a heartbeat)
-    and to its fixed outputs. Every public method is safe to call from any thread.
+    and to its fixed outputs. Every public method is safe to call from any thread; the
+    link faults (:meth:`cut`, :meth:`restore`, :meth:`set_packet_loss`) are
+    :class:`~sim.udp.VehicleServer`'s, by sysid.
 
     Args:
         configs: One config per vehicle; sysids must be distinct.
@@ -2272,7 +2214,8 @@ class SimFleet:
         outputs: Fixed output addresses: none, one shared by every vehicle, or one
             per vehicle (in the order of ``configs``).
         physics_rate_hz: Rate of the physics step (and the finest message rate).
-        seed: Seed of the garbage generator (vehicle i uses seed + sysid).
+        seed: Seed of the garbage generator (vehicle i uses seed + sysid) and of the
+            packet losses.
         clock: Monotonic clock in seconds that paces the loop.
 
     Raises:
@@ -2295,88 +2238,21 @@ class SimFleet:
         sysids = [c.sysid for c in configs]
         if len(set(sysids)) != len(sysids):
             raise ConfigError(ARGUMENTS_SOURCE, "first_sysid", f"duplicate sysids {sysids}")
-        if isinstance(base_port, bool) or not isinstance(base_port, int):
-            raise ConfigError(ARGUMENTS_SOURCE, "base_port", "must be an integer")
-        if base_port != 0 and not 1024 <= base_port <= 65535 - len(configs) + 1:
-            raise ConfigError(ARGUMENTS_SOURCE, "base_port", f"out of range: {base_port}")
-        if len(outputs) not in (0, 1, len(configs)):
-            raise ConfigError(
-                ARGUMENTS_SOURCE, "out", f"give 0, 1 or {len(configs)} outputs, got {len(outputs)}"
-            )
+        super().__init__(
+            sysids,
+            key_name="sysid",
+            base_port=base_port,
+            outputs=outputs,
+            physics_rate_hz=_positive(physics_rate_hz, "physics_rate_hz"),
+            max_datagram_bytes=65535,
+            seed=seed,
+            error=SimVehicleError,
+            name="fleet",
+            thread_name="sim-fleet",
+            clock=clock,
+        )
         self._configs = tuple(configs)
-        self._base_port = base_port
-        self._outputs = tuple((str(h), int(p)) for h, p in outputs)
-        self._dt_s = 1.0 / _positive(physics_rate_hz, "physics_rate_hz")
         self._seed = seed
-        self._clock = clock
-        self._endpoints: tuple[_Endpoint, ...] = ()
-        self._by_sysid: dict[int, _Endpoint] = {}
-        self._calls = LoopCalls(SimVehicleError, "fleet")
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
-
-    # ------------------------------------------------------------------ lifecycle
-
-    def start(self) -> None:
-        """Bind every socket and start the loop thread.
-
-        Raises:
-            OSError: If a port cannot be bound (nothing is left open then).
-            SimVehicleError: If the fleet was already started.
-        """
-        if self._thread is not None:
-            raise SimVehicleError("fleet already started")
-        endpoints: list[_Endpoint] = []
-        try:
-            for i, config in enumerate(self._configs):
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                endpoints.append(
-                    _Endpoint(SimVehicle(config, seed=self._seed + config.sysid), sock, ())
-                )
-                port = 0 if self._base_port == 0 else self._base_port + i
-                sock.bind(("127.0.0.1", port))
-                sock.setblocking(False)
-                if len(self._outputs) == 1:
-                    endpoints[-1].outputs = self._outputs
-                elif self._outputs:
-                    endpoints[-1].outputs = (self._outputs[i],)
-        except OSError:
-            for endpoint in endpoints:
-                endpoint.sock.close()
-            raise
-        self._endpoints = tuple(endpoints)
-        self._by_sysid = {e.vehicle.sysid: e for e in endpoints}
-        self._thread = threading.Thread(target=self._run, name="sim-fleet", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop the loop thread and close every socket (idempotent)."""
-        self._stop.set()
-        self._calls.wake()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
-        for endpoint in self._endpoints:
-            endpoint.sock.close()
-        self._calls.close()
-
-    def __enter__(self) -> SimFleet:
-        self.start()
-        return self
-
-    def __exit__(self, *_: object) -> None:
-        self.stop()
-
-    @property
-    def running(self) -> bool:
-        """Whether the loop thread is alive."""
-        return self._thread is not None and self._thread.is_alive()
-
-    @property
-    def error(self) -> BaseException | None:
-        """The exception that ended the loop thread, if one did."""
-        return self._error
 
     @property
     def configs(self) -> tuple[VehicleConfig, ...]:
@@ -2386,123 +2262,58 @@ class SimFleet:
     @property
     def addresses(self) -> tuple[tuple[int, Address], ...]:
         """(sysid, (host, port)) of every vehicle, in order (after :meth:`start`)."""
-        return tuple((e.vehicle.sysid, e.sock.getsockname()) for e in self._endpoints)
+        return tuple((link.vehicle.sysid, link.sock.getsockname()) for link in self._links)
 
     # ------------------------------------------------------------------ faults, state
 
     def state(self) -> tuple[FleetVehicleState, ...]:
         """A snapshot of every vehicle and its link, in order."""
-        return self._call(lambda: tuple(e.state() for e in self._endpoints))
-
-    def cut(self, sysid: int) -> None:
-        """Drop all traffic of vehicle ``sysid`` both ways (link loss)."""
-        endpoint = self._endpoint(sysid)
-        self._call(lambda: setattr(endpoint, "cut", True))
-
-    def restore(self, sysid: int) -> None:
-        """Undo :meth:`cut`."""
-        endpoint = self._endpoint(sysid)
-        self._call(lambda: setattr(endpoint, "cut", False))
+        return self._call(lambda: tuple(_link_state(link) for link in self._links))
 
     def pose_off(self, sysid: int) -> None:
         """Stop LOCAL_POSITION_NED of vehicle ``sysid`` (heartbeats go on)."""
-        endpoint = self._endpoint(sysid)
-        self._call(lambda: endpoint.vehicle.set_pose_stream(False))
+        vehicle = self._link(sysid).vehicle
+        self._call(lambda: vehicle.set_pose_stream(False))
 
     def pose_on(self, sysid: int) -> None:
         """Resume LOCAL_POSITION_NED of vehicle ``sysid``."""
-        endpoint = self._endpoint(sysid)
-        self._call(lambda: endpoint.vehicle.set_pose_stream(True))
+        vehicle = self._link(sysid).vehicle
+        self._call(lambda: vehicle.set_pose_stream(True))
 
     def set_battery(self, sysid: int, fraction: float) -> None:
         """Set the remaining charge (in [0, 1]) of vehicle ``sysid``."""
-        endpoint = self._endpoint(sysid)
-        self._call(lambda: endpoint.vehicle.set_battery_fraction(fraction))
+        vehicle = self._link(sysid).vehicle
+        self._call(lambda: vehicle.set_battery_fraction(fraction))
 
     def switch_mode(self, sysid: int, name: str) -> None:
         """Switch vehicle ``sysid`` into mode ``name`` from outside the link (a pilot or
         another ground station; :meth:`SimVehicle.switch_mode`)."""
-        endpoint = self._endpoint(sysid)
-        self._call(lambda: endpoint.vehicle.switch_mode(name))
+        vehicle = self._link(sysid).vehicle
+        self._call(lambda: vehicle.switch_mode(name))
 
     def push(self, sysid: int, accel_ned_mps2: Sequence[float]) -> None:
         """Set a constant disturbance acceleration (NED, m/s²) on vehicle ``sysid``."""
-        endpoint = self._endpoint(sysid)
+        vehicle = self._link(sysid).vehicle
         accel = tuple(accel_ned_mps2)
-        self._call(lambda: endpoint.vehicle.set_push(accel))
+        self._call(lambda: vehicle.set_push(accel))
 
     def garbage(self, sysid: int, count: int) -> None:
         """Send ``count`` random datagrams and ``count`` NaN LOCAL_POSITION_NED to the peer."""
-        endpoint = self._endpoint(sysid)
-        self._call(lambda: endpoint.vehicle.queue_garbage(count))
+        vehicle = self._link(sysid).vehicle
+        self._call(lambda: vehicle.queue_garbage(count))
 
     # ------------------------------------------------------------------ internals
 
-    def _endpoint(self, sysid: int) -> _Endpoint:
-        endpoint = self._by_sysid.get(sysid)
-        if endpoint is None:
-            known = sorted(self._by_sysid) or [c.sysid for c in self._configs]
-            raise ConfigError(ARGUMENTS_SOURCE, "sysid", f"no vehicle {sysid!r} (have {known})")
-        return endpoint
+    def _new_vehicle(self, index: int) -> SimVehicle:
+        config = self._configs[index]
+        return SimVehicle(config, seed=self._seed + config.sysid)
 
-    def _call(self, fn: Callable[[], _T], timeout_s: float = 5.0) -> _T:
-        return self._calls.call(
-            fn, loop=self._thread, running=self.running, cause=self._error, timeout_s=timeout_s
-        )
-
-    def _run(self) -> None:
-        try:
-            self._loop()
-        except BaseException as e:  # kept in .error and reported, never swallowed
-            self._error = e
-            print(f"sim fleet loop died: {e!r}", file=sys.stderr, flush=True)
-        finally:
-            self._calls.fail_pending()
-
-    def _loop(self) -> None:
-        socks = {e.sock.fileno(): e for e in self._endpoints}
-        wake = self._calls.fileno()
-        next_step = self._clock()
-        while not self._stop.is_set():
-            timeout = min(max(0.0, next_step - self._clock()), self._dt_s)
-            readable, _, _ = select.select([*socks, wake], [], [], timeout)
-            for fd in readable:
-                if fd == wake:
-                    self._calls.drain_wake()
-                else:
-                    self._drain(socks[fd])
-            self._calls.run_pending()
-            now = self._clock()
-            steps = 0
-            while now >= next_step and steps < 10:
-                for endpoint in self._endpoints:
-                    endpoint.vehicle.step(self._dt_s)
-                next_step += self._dt_s
-                steps += 1
-            if now - next_step > 0.1:
-                next_step = now  # far behind (a stalled machine): drop time, do not burst
-            for endpoint in self._endpoints:
-                endpoint.flush()
-
-    def _drain(self, endpoint: _Endpoint) -> None:
-        for _ in range(_MAX_DATAGRAMS_PER_WAKE):
-            try:
-                data, address = endpoint.sock.recvfrom(65535)
-            except BlockingIOError:
-                return
-            except OSError:
-                endpoint.counts["socket_errors"] += 1
-                continue
-            endpoint.counts["datagrams_in"] += 1
-            if endpoint.cut:
-                endpoint.counts["dropped_while_cut"] += 1
-                continue
-            result = endpoint.vehicle.receive(data)
-            if result.accepted:
-                endpoint.peer = (address[0], address[1])
-            for reply in result.reply_to_sender:
-                endpoint.send(reply, (address[0], address[1]))
-            endpoint.flush()
+    def _deliver(self, link: UdpLink[SimVehicle], data: bytes, sender: Address) -> None:
+        result = link.vehicle.receive(data)
+        if result.accepted:
+            link.peer = sender
+        for reply in result.reply_to_sender:
+            link.send_to(reply, sender)
 
 
 __all__ = [

@@ -37,21 +37,19 @@ import argparse
 import functools
 import json
 import math
-import select
 import socket
 import struct
 import sys
-import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from groundstation.errors import ConfigError, GroundStationError
-from sim.loop import LoopCalls
+from sim.loop import SimLoop
 
 if TYPE_CHECKING:
     from sim.crazyflie import CrazyflieSimServer
@@ -408,7 +406,6 @@ def _count(value: int, key: str) -> int:
 # ====================================================================== the server
 
 Address = tuple[str, int]
-_T = TypeVar("_T")
 
 
 @dataclass(slots=True)
@@ -460,10 +457,12 @@ class _Held:
     datagram: bytes = field(repr=False)
 
 
-class SimMocapServer:
+class SimMocapServer(SimLoop):
     """The simulated mocap on one UDP socket, captured and sent by one loop thread.
 
     Every public method is safe to call from any thread (calls are handed to the loop).
+    A test may :meth:`~sim.loop.SimLoop.open` it and turn its loop by hand
+    (:meth:`~sim.loop.SimLoop.run_once`) on a clock it steps itself.
 
     Args:
         source: Returns the true world pose of every body, by name (called on the loop
@@ -504,59 +503,18 @@ class SimMocapServer:
             mocap_from_world_translation_m=mocap_from_world_translation_m,
             seed=seed,
         )
-        self._clock = clock
+        super().__init__(
+            error=SimMocapError, name="mocap server", thread_name="sim-mocap", clock=clock
+        )
         self._latency_s = 0.0
         self._paused = False
         self._sock: socket.socket | None = None
         self._subscribers: dict[Address, _Subscriber] = {}
         self._fixed: dict[Address, _Subscriber] = {}
         self._held: deque[_Held] = deque()
-        self._calls = LoopCalls(SimMocapError, "mocap server")
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
+        self._next_frame_s = 0.0
 
     # ---- lifecycle -----------------------------------------------------------------
-
-    def start(self) -> None:
-        """Bind the socket and start the loop thread.
-
-        Raises:
-            OSError: If the address cannot be bound.
-            SimMocapError: If already started.
-        """
-        if self._thread is not None:
-            raise SimMocapError("mocap server already started")
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind((self._host, self._port))
-        except OSError:
-            sock.close()
-            raise
-        sock.setblocking(False)
-        self._sock = sock
-        now = self._clock()
-        self._fixed = {a: _Subscriber(a, now) for a in self._destinations}
-        self._thread = threading.Thread(target=self._run, name="sim-mocap", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop the loop thread and close the socket (idempotent)."""
-        self._stop.set()
-        self._calls.wake()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
-        if self._sock is not None:
-            self._sock.close()
-        self._calls.close()
-
-    def __enter__(self) -> SimMocapServer:
-        self.start()
-        return self
-
-    def __exit__(self, *_: object) -> None:
-        self.stop()
 
     @property
     def address(self) -> Address:
@@ -565,16 +523,6 @@ class SimMocapServer:
             raise SimMocapError("mocap server not started")
         host, port = self._sock.getsockname()[:2]
         return str(host), int(port)
-
-    @property
-    def running(self) -> bool:
-        """Whether the loop thread is alive."""
-        return self._thread is not None and self._thread.is_alive()
-
-    @property
-    def error(self) -> BaseException | None:
-        """The exception that ended the loop thread, if one did."""
-        return self._error
 
     # ---- state and faults ---------------------------------------------------------
 
@@ -645,43 +593,40 @@ class SimMocapServer:
             counts=MocapCounts(**self._builder.counts),
         )
 
-    def _call(self, fn: Callable[[], _T], timeout_s: float = 5.0) -> _T:
-        return self._calls.call(
-            fn, loop=self._thread, running=self.running, cause=self._error, timeout_s=timeout_s
-        )
-
-    def _run(self) -> None:
+    def _open(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            self._loop()
-        except BaseException as e:  # kept in .error and reported, never swallowed
-            self._error = e
-            print(f"sim mocap loop died: {e!r}", file=sys.stderr, flush=True)
-        finally:
-            self._calls.fail_pending()
+            sock.bind((self._host, self._port))
+        except OSError:
+            sock.close()
+            raise
+        sock.setblocking(False)
+        self._sock = sock
+        now = self._clock()
+        self._fixed = {a: _Subscriber(a, now) for a in self._destinations}
+        self._next_frame_s = now
 
-    def _loop(self) -> None:
+    def _close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+
+    def _readers(self) -> Mapping[int, Callable[[], None]]:
         assert self._sock is not None
-        sock_fd = self._sock.fileno()
-        wake_fd = self._calls.fileno()
-        next_frame = self._clock()
-        while not self._stop.is_set():
-            now = self._clock()
-            wake = next_frame if not self._held else min(next_frame, self._held[0].due_s)
-            readable, _, _ = select.select([sock_fd, wake_fd], [], [], max(0.0, wake - now))
-            if wake_fd in readable:
-                self._calls.drain_wake()
-            if sock_fd in readable:
-                self._receive_requests()
-            self._calls.run_pending()
-            now = self._clock()
-            if now >= next_frame:
-                if not self._paused:
-                    datagram = self._builder.build(now, self._source())
-                    self._held.append(_Held(now + self._latency_s, datagram))
-                next_frame += self._period_s
-                if next_frame <= now:  # fell behind by a whole period: restart the grid
-                    next_frame = now + self._period_s
-            self._send_due(self._clock())
+        return {self._sock.fileno(): self._receive_requests}
+
+    def _timeout_s(self, now_s: float) -> float:
+        due = self._next_frame_s if not self._held else min(self._next_frame_s, self._held[0].due_s)
+        return max(0.0, due - now_s)
+
+    def _tick(self, now_s: float) -> None:
+        if now_s >= self._next_frame_s:
+            if not self._paused:
+                datagram = self._builder.build(now_s, self._source())
+                self._held.append(_Held(now_s + self._latency_s, datagram))
+            self._next_frame_s += self._period_s
+            if self._next_frame_s <= now_s:  # fell behind by a whole period: restart the grid
+                self._next_frame_s = now_s + self._period_s
+        self._send_due(self._clock())
 
     def _send_due(self, now: float) -> None:
         assert self._sock is not None
