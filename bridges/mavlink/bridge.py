@@ -32,9 +32,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
-from concurrent.futures import TimeoutError as FutureTimeoutError
-from typing import TYPE_CHECKING, Literal, TypeVar, cast
+from typing import TYPE_CHECKING, Literal, cast
 
 from bridges.base import (
     BridgeError,
@@ -48,6 +46,7 @@ from bridges.base import (
     Telemetry,
     VehicleBridge,
 )
+from bridges.iothread import ForwardPose, StopStream, StreamSetpoint
 from bridges.kinds import BridgeSettings
 from bridges.mavlink import codec, params
 from bridges.mavlink.link import (
@@ -58,9 +57,6 @@ from bridges.mavlink.link import (
     MavlinkStats,
     ReadParameters,
     SendOrigin,
-    SendVision,
-    StopStream,
-    StreamSetpoint,
     UseWorldFrame,
     VerifyArmed,
     VerifyMode,
@@ -89,10 +85,6 @@ UNSIGNED_PROBE_S = 1.5
 
 PX4_OFFBOARD_PRESTREAM_S = 1.0
 CLOSE_JOIN_TIMEOUT_S = 2.0
-# A caller waits this much longer than the command's own deadline for the I/O thread
-# to report it, so that the thread (which enforces the deadline) always answers first.
-_ANSWER_MARGIN_S = 1.0
-_T = TypeVar("_T")
 
 
 class MavlinkBridge:
@@ -530,7 +522,7 @@ class MavlinkBridge:
             BridgeError: Not connected.
         """
         codec.vision_fields(pose)
-        self._require_link().post(SendVision(pose))
+        self._require_link().post(ForwardPose(pose))
 
     def use_world_frame(self, origin: GeodeticPoint) -> None:
         """Report poses in the world ENU frame about ``origin`` from now on.
@@ -601,10 +593,8 @@ class MavlinkBridge:
             raise ValueError(f"timeout_s must be positive and finite, got {timeout_s}")
         if not wanted:
             return {}
-        deadline = self._clock() + timeout_s
-        result: Future[dict[str, float]] = Future()
-        self._require_link().post(ReadParameters(wanted, deadline, result))
-        return self._await(result, deadline, "read parameters")
+        request = ReadParameters(wanted, deadline_s=self._clock() + timeout_s)
+        return self._require_link().ask(request, "read parameters")
 
     def setup_signing(self, key: bytes, timeout_s: float) -> SigningSetup:
         """Install a MAVLink 2 signing key on the vehicle, then sign with it.
@@ -640,11 +630,8 @@ class MavlinkBridge:
             raise ValueError(f"key must be 32 bytes, got {len(key)}")
         if not (math.isfinite(timeout_s) and timeout_s > 0.0):
             raise ValueError(f"timeout_s must be positive and finite, got {timeout_s}")
-        link = self._require_link()
-        deadline = self._clock() + timeout_s
-        installed: Future[tuple[float, int]] = Future()
-        link.post(InstallSigning(bytes(key), deadline, installed))
-        confirmed_after_s, sends = self._await(installed, deadline, "signing")
+        request = InstallSigning(bytes(key), deadline_s=self._clock() + timeout_s)
+        confirmed_after_s, sends = self._require_link().ask(request, "signing")
         with self._lock:
             self._signing_key = bytes(key)
         setup = SigningSetup(confirmed_after_s, sends, self._obeys_unsigned())
@@ -748,18 +735,8 @@ class MavlinkBridge:
         *,
         unsigned: bool = False,
     ) -> None:
-        link = self._require_link()
-        result: Future[None] = Future()
-        link.post(CommandRequest(label, command, params, deadline, verify, result, unsigned))
-        self._await(result, deadline, label)
-
-    def _await(self, result: Future[_T], deadline: float, label: str) -> _T:
-        """The I/O thread's answer (it enforces ``deadline``; this waits a margin more)."""
-        wait_s = max(0.0, deadline - self._clock()) + _ANSWER_MARGIN_S
-        try:
-            return result.result(timeout=wait_s)
-        except FutureTimeoutError as e:
-            raise CommandTimeout(self.vehicle_id, f"{label}: the I/O thread did not answer") from e
+        request = CommandRequest(label, command, params, verify, unsigned, deadline_s=deadline)
+        self._require_link().ask(request, label)
 
 
 def _signature_hint(stats: MavlinkStats) -> str:

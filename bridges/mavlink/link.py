@@ -1,13 +1,13 @@
 """The I/O thread of one MAVLink vehicle: the only owner of its socket and parser.
 
-:class:`MavlinkLink` runs one daemon thread. Each cycle it takes every request that
-other threads have posted to its inbox, drains the socket (at most
-``MAX_DATAGRAMS_PER_CYCLE`` reads, so that a flood cannot starve the sends), sends the
-GCS heartbeat (1 Hz), the streamed setpoint (``setpoint_rate_hz``) and the command in
-progress (with its retries), then publishes one immutable :class:`LinkSnapshot` by a
-single reference swap and notifies waiters. Nothing else in the process touches the
-connection; every send still goes through one lock because pymavlink's ``send`` has
-none.
+:class:`MavlinkLink` is an :class:`~bridges.iothread.IoThread` (the inbox, the cycle,
+the published snapshot and the answers are the base's). Each cycle it applies every
+request posted to its inbox, drains the socket (at most ``MAX_DATAGRAMS_PER_CYCLE``
+reads, so that a flood cannot starve the sends), sends the GCS heartbeat (1 Hz), the
+streamed setpoint (``setpoint_rate_hz``) and the command in progress (with its
+retries), then publishes one immutable :class:`LinkSnapshot`; the socket's readability
+wakes it. Nothing else in the process touches the connection; every send still goes
+through one lock because pymavlink's ``send`` has none.
 
 Commands run one at a time (a COMMAND_ACK names the command but not its parameters, so
 two commands of the same id in flight could not be told apart). A command is resent
@@ -21,15 +21,11 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import queue
-import select
 import socket
 import struct
 import threading
 import time
-from collections import deque
-from collections.abc import Callable, Mapping
-from concurrent.futures import Future
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -45,6 +41,18 @@ from bridges.base import (
     Pose,
     Setpoint,
     Telemetry,
+)
+from bridges.iothread import (
+    MAX_IDLE_S,
+    ActiveCommand,
+    Answered,
+    CommandQueue,
+    ForwardPose,
+    IoThread,
+    SetpointStream,
+    StopStream,
+    StreamSetpoint,
+    next_on_grid,
 )
 from bridges.mavlink import codec, params
 from bridges.mavlink.modes import (
@@ -62,7 +70,6 @@ _log = logging.getLogger(__name__)
 MAX_DATAGRAMS_PER_CYCLE = 256
 UDP_RECEIVE_BUFFER_BYTES = 1 << 20
 HEARTBEAT_PERIOD_S = 1.0
-MAX_IDLE_S = 0.05  # the loop publishes at least this often, even with nothing to do
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
@@ -198,16 +205,15 @@ class VerifyArmed:
 
 
 @dataclass(frozen=True, slots=True)
-class CommandRequest:
-    """One COMMAND_LONG to run, answered through ``result``.
+class CommandRequest(Answered[None]):
+    """One COMMAND_LONG to run, answered through ``result`` (None, or a
+    :class:`BridgeError`) by ``deadline_s``.
 
     Attributes:
         label: Human name for errors (``"set mode GUIDED"``).
         command: MAV_CMD id.
         params: param1 … param7.
-        deadline_s: Station time after which the command has failed.
         verify: A heartbeat condition that must follow the ACK, or None.
-        result: Resolved with None, or failed with a :class:`BridgeError`.
         unsigned: Send it without a signature even on a signing link (to find out
             whether the vehicle obeys unsigned commands on this link).
     """
@@ -215,25 +221,8 @@ class CommandRequest:
     label: str
     command: int
     params: tuple[float, float, float, float, float, float, float]
-    deadline_s: float
-    verify: VerifyMode | VerifyArmed | None
-    result: Future[None]
+    verify: VerifyMode | VerifyArmed | None = None
     unsigned: bool = False
-
-
-@dataclass(frozen=True, slots=True)
-class StreamSetpoint:
-    setpoint: Setpoint
-
-
-@dataclass(frozen=True, slots=True)
-class StopStream:
-    pass
-
-
-@dataclass(frozen=True, slots=True)
-class SendVision:
-    pose: Pose
 
 
 @dataclass(frozen=True, slots=True)
@@ -244,23 +233,20 @@ class SendOrigin:
 
 
 @dataclass(frozen=True, slots=True)
-class ReadParameters:
+class ReadParameters(Answered[dict[str, float]]):
     """Read parameters by name (PARAM_REQUEST_READ, param_index -1), answered through
-    ``result`` with the values read by ``deadline_s`` (all of them, or fewer).
+    ``result`` with name -> value of every parameter read by ``deadline_s`` (all of
+    them, or fewer: the reading ends with what it has then).
 
     Attributes:
         names: Parameter names (validated, distinct).
-        deadline_s: Station time at which the reading ends with what it has.
-        result: Resolved with name -> value of every parameter read.
     """
 
     names: tuple[str, ...]
-    deadline_s: float
-    result: Future[dict[str, float]]
 
 
 @dataclass(frozen=True, slots=True)
-class InstallSigning:
+class InstallSigning(Answered[tuple[float, int]]):
     """Install a signing key on the vehicle (SETUP_SIGNING) and sign with it.
 
     SETUP_SIGNING has no answer: the key counts as installed once a message from the
@@ -268,22 +254,15 @@ class InstallSigning:
     unsigned and wrongly signed messages are let through; from then on only messages
     signed with the key are.
 
+    ``result`` is resolved with (seconds from the first SETUP_SIGNING to the confirming
+    message, SETUP_SIGNINGs sent), or failed with a :class:`BridgeError` that says what
+    was heard instead; ``deadline_s`` is when the installation has failed.
+
     Attributes:
         key: The 32-byte key.
-        deadline_s: Station time after which the installation has failed.
-        result: Resolved with (seconds from the first SETUP_SIGNING to the confirming
-            message, SETUP_SIGNINGs sent), or failed with a :class:`BridgeError` that
-            says what was heard instead.
     """
 
     key: bytes
-    deadline_s: float
-    result: Future[tuple[float, int]]
-
-
-@dataclass(frozen=True, slots=True)
-class Shutdown:
-    pass
 
 
 @dataclass(frozen=True, slots=True)
@@ -298,11 +277,10 @@ Request = (
     | UseWorldFrame
     | StreamSetpoint
     | StopStream
-    | SendVision
+    | ForwardPose
     | SendOrigin
     | ReadParameters
     | InstallSigning
-    | Shutdown
 )
 
 
@@ -357,15 +335,13 @@ def _accept_any(mav: Any, msg_id: int) -> bool:
     return True
 
 
-class _ActiveCommand:
+class _ActiveCommand(ActiveCommand[CommandRequest]):
     """I/O-thread-only state of the command in progress."""
 
-    __slots__ = ("acked_at", "heard_since_send", "mode_seen", "request", "sends", "sent_at")
+    __slots__ = ("acked_at", "heard_since_send", "mode_seen")
 
     def __init__(self, request: CommandRequest) -> None:
-        self.request = request
-        self.sends = 0
-        self.sent_at = -math.inf
+        super().__init__(request)
         self.acked_at: float | None = None
         self.heard_since_send = False  # a heartbeat came after the first send
         self.mode_seen = False  # a heartbeat after the first send showed the wanted mode
@@ -388,7 +364,7 @@ def _open_connection(address: str, source_system: int, source_component: int) ->
     return conn
 
 
-class MavlinkLink:
+class MavlinkLink(IoThread[LinkSnapshot, Request]):
     """The I/O thread of one vehicle; created and driven by ``MavlinkBridge``.
 
     Args:
@@ -430,19 +406,17 @@ class MavlinkLink:
         world_origin: GeodeticPoint | None = None,
         share_origin: bool = False,
     ) -> None:
-        self.vehicle_id = vehicle_id
-        self._target_system = target_system
-        self._target_component = target_component
-        self._source_system = source_system
-        self._autopilot: Autopilot = autopilot
-        self._setpoint_period_s = 1.0 / setpoint_rate_hz
-        self._command_timeout_s = command_timeout_s
-        self._command_retries = command_retries
-        self._clock = clock
         try:
             self._conn = _open_connection(address, source_system, source_component)
         except Exception as e:  # pymavlink raises anything from ValueError to SerialException
             raise BridgeError(vehicle_id, f"cannot open {address!r}: {e}") from e
+        super().__init__(vehicle_id, thread_name=f"mavlink-{vehicle_id}", clock=clock)
+        self._target_system = target_system
+        self._target_component = target_component
+        self._source_system = source_system
+        self._autopilot: Autopilot = autopilot
+        self._command_timeout_s = command_timeout_s
+        self._command_retries = command_retries
         self._mav: Any = self._conn.mav
         self._datagrams = isinstance(self._conn, mavutil.mavudp)
         if self._datagrams:
@@ -461,13 +435,6 @@ class MavlinkLink:
             # Unsigned incoming is rejected, unless the key is still to be installed.
             signing.allow_unsigned_callback = _accept_any if accept_unsigned else None
         self._send_lock = threading.Lock()
-        self._inbox: queue.SimpleQueue[Request] = queue.SimpleQueue()
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
-        self._published_cond = threading.Condition()
-        self._thread = threading.Thread(target=self._run, name=f"mavlink-{vehicle_id}", daemon=True)
-        self.fatal_error: BaseException | None = None
 
         # ---- everything below is owned by the I/O thread --------------------------
         self._last_heartbeat_s: float | None = None
@@ -486,17 +453,11 @@ class MavlinkLink:
         self._home_amsl_m: float | None = None
         self._home_amsl_time_s: float | None = None
         self._armed_since_s: float | None = None
-        self._setpoint_wire: codec.SetpointWire | None = None
-        self._next_setpoint_s = math.inf
-        self._last_setpoint_s: float | None = None
-        self._streaming_since_s: float | None = None
-        self._setpoints_sent = 0
-        self._max_setpoint_gap_s = 0.0
+        self._stream: SetpointStream[codec.SetpointWire] = SetpointStream(1.0 / setpoint_rate_hz)
         self._next_heartbeat_s = -math.inf
-        self._pending: deque[CommandRequest] = deque()
-        # (future, value, error): answered after the next publish
-        self._answers: list[tuple[Future[Any], Any, BridgeError | None]] = []
-        self._active: _ActiveCommand | None = None
+        self._commands: CommandQueue[CommandRequest, _ActiveCommand] = CommandQueue(
+            _ActiveCommand, self._answer
+        )
         self._param_reads: list[_ParameterRead] = []
         self._install: _SigningInstall | None = None
         # The world frame: the vehicle's EKF origin, the world's, and the map between.
@@ -542,174 +503,71 @@ class MavlinkLink:
 
     # ---- called from other threads -----------------------------------------------
 
-    def start(self) -> None:
-        """Start the I/O thread (it sends the first heartbeat at once)."""
-        self._thread.start()
-
-    @property
-    def alive(self) -> bool:
-        """Whether the I/O thread is running."""
-        return self._thread.is_alive()
-
-    def post(self, request: Request) -> None:
-        """Hand a request to the I/O thread and wake it.
-
-        Raises:
-            BridgeError: If the I/O thread is not running.
-        """
-        if not self._thread.is_alive():
-            raise self._dead_error()
-        self._inbox.put(request)
-        # A full wake-up pipe means a wake-up is pending anyway; a closed one, shutdown.
-        with contextlib.suppress(OSError):
-            self._wake_w.send(b"\0")
-
-    def wait_for(self, predicate: Callable[[LinkSnapshot], bool], deadline_s: float) -> bool:
-        """Wait until a published snapshot satisfies ``predicate`` or ``deadline_s`` passes.
-
-        Returns:
-            Whether the predicate held before the deadline.
-        """
-        with self._published_cond:
-            while True:
-                if predicate(self.snapshot):
-                    return True
-                remaining = deadline_s - self._clock()
-                if remaining <= 0.0 or not self._thread.is_alive():
-                    return bool(predicate(self.snapshot))
-                self._published_cond.wait(min(remaining, 0.1))
-
     def stop(self, join_timeout_s: float) -> None:
         """Stop the thread (joined within ``join_timeout_s``) and close the connection."""
-        if self._thread.is_alive():
-            self._inbox.put(Shutdown())
-            with contextlib.suppress(OSError):
-                self._wake_w.send(b"\0")
-            self._thread.join(join_timeout_s)
-            if self._thread.is_alive():
-                _log.warning(
-                    "%s: I/O thread did not stop within %.1f s", self.vehicle_id, join_timeout_s
-                )
-        for closer in (self._conn.close, self._wake_r.close, self._wake_w.close):
-            try:
-                closer()
-            except OSError as e:
-                _log.debug("%s: close: %s", self.vehicle_id, e)
-
-    def _dead_error(self) -> BridgeError:
-        if self.fatal_error is not None:
-            return BridgeError(self.vehicle_id, f"I/O thread failed: {self.fatal_error!r}")
-        return BridgeError(self.vehicle_id, "link is closed")
+        super().stop(join_timeout_s)
+        try:
+            self._conn.close()
+        except OSError as e:
+            _log.debug("%s: close: %s", self.vehicle_id, e)
 
     # ---- the I/O thread -------------------------------------------------------------
 
-    def _run(self) -> None:
-        try:
-            self._loop()
-        except BaseException as e:  # recorded, every waiter is told, then the thread ends
-            self.fatal_error = e
-            _log.exception("%s: I/O thread failed", self.vehicle_id)
-        finally:
-            self._fail_all()
-            self._publish(self._clock(), alive=False)
+    def _service(self, now: float) -> None:
+        self._service_heartbeat(now)
+        self._service_setpoint(now)
+        self._service_command(now)
+        self._service_world_frame(now)
+        self._service_parameters(now)
+        self._service_install(now)
 
-    def _loop(self) -> None:
-        while True:
-            now = self._clock()
-            if not self._drain_inbox(now):
-                return
-            self._receive()
-            now = self._clock()
-            self._service_heartbeat(now)
-            self._service_setpoint(now)
-            self._service_command(now)
-            self._service_world_frame(now)
-            self._service_parameters(now)
-            self._service_install(now)
-            self._publish(now, alive=True)
-            self._sleep(self._next_wakeup(now) - self._clock())
-
-    def _fail_all(self) -> None:
-        error = self._dead_error()
-        if self._active is not None:
-            self._finish(self._active, error)
-        while self._pending:
-            self._pending.popleft().result.set_exception(error)
+    def _fail_work(self, error: BridgeError) -> None:
+        self._commands.fail(error)
         for read in self._param_reads:
-            self._answers.append((read.request.result, None, error))
+            self._answer(read.request.result, None, error)
         self._param_reads = []
         if self._install is not None:
-            self._answers.append((self._install.request.result, None, error))
+            self._answer(self._install.request.result, None, error)
             self._install = None
-        while True:
-            try:
-                request = self._inbox.get_nowait()
-            except queue.Empty:
-                return
-            if isinstance(request, CommandRequest | ReadParameters | InstallSigning):
-                request.result.set_exception(error)
 
-    def _drain_inbox(self, now: float) -> bool:
-        """Apply every posted request; False on shutdown."""
-        while True:
-            try:
-                request = self._inbox.get_nowait()
-            except queue.Empty:
-                return True
-            if isinstance(request, Shutdown):
-                return False
-            if isinstance(request, CommandRequest):
-                self._pending.append(request)
-            elif isinstance(request, StreamSetpoint):
-                self._start_or_update_stream(request.setpoint, now)
-            elif isinstance(request, StopStream):
-                self._setpoint_wire = None
-                self._next_setpoint_s = math.inf
-                self._last_setpoint_s = None
-                self._streaming_since_s = None
-            elif isinstance(request, SendVision):
-                self._send_vision(request.pose)
-            elif isinstance(request, ReadParameters):
-                if request.result.set_running_or_notify_cancel():
-                    self._param_reads.append(_ParameterRead(request))
-            elif isinstance(request, InstallSigning):
-                self._start_install(request)
-            elif isinstance(request, UseWorldFrame):
-                self._set_world_origin(request.origin)
-            elif isinstance(request, SendOrigin):
-                self._send(
-                    self._mav.set_gps_global_origin_encode(
-                        self._target_system,
-                        request.latitude_e7,
-                        request.longitude_e7,
-                        request.altitude_mm,
-                        int(time.time() * 1e6),
-                    )
+    def _apply(self, request: Request, now: float) -> None:
+        if isinstance(request, CommandRequest):
+            self._commands.submit(request)
+        elif isinstance(request, StreamSetpoint):
+            self._start_or_update_stream(request.setpoint, now)
+        elif isinstance(request, StopStream):
+            self._stream.stop()
+        elif isinstance(request, ForwardPose):
+            self._send_vision(request.pose)
+        elif isinstance(request, ReadParameters):
+            if request.result.set_running_or_notify_cancel():
+                self._param_reads.append(_ParameterRead(request))
+        elif isinstance(request, InstallSigning):
+            self._start_install(request)
+        elif isinstance(request, UseWorldFrame):
+            self._set_world_origin(request.origin)
+        elif isinstance(request, SendOrigin):
+            self._send(
+                self._mav.set_gps_global_origin_encode(
+                    self._target_system,
+                    request.latitude_e7,
+                    request.longitude_e7,
+                    request.altitude_mm,
+                    int(time.time() * 1e6),
                 )
+            )
 
-    def _sleep(self, timeout_s: float) -> None:
-        timeout_s = min(max(timeout_s, 0.0), MAX_IDLE_S)
+    def _descriptors(self) -> Sequence[Any] | None:
         fd = self._conn.fd
-        readers: list[Any] = [self._wake_r] if fd is None else [self._wake_r, fd]
-        if fd is None:
-            timeout_s = min(timeout_s, 0.01)  # a transport without a descriptor is polled
-        try:
-            ready, _, _ = select.select(readers, [], [], timeout_s)
-        except (OSError, ValueError) as e:  # descriptor closed under us
-            self._counts["io_errors"] += 1
-            _log.debug("%s: select: %s", self.vehicle_id, e)
-            time.sleep(timeout_s)
-            return
-        if self._wake_r in ready:
-            try:
-                while self._wake_r.recv(4096):
-                    pass
-            except (BlockingIOError, OSError):
-                pass
+        return None if fd is None else (fd,)
+
+    def _io_error(self, what: str, error: OSError | ValueError) -> None:
+        self._counts["io_errors"] += 1
+        _log.debug("%s: %s: %s", self.vehicle_id, what, error)
 
     def _next_wakeup(self, now: float) -> float:
-        wake = min(self._next_heartbeat_s, self._next_setpoint_s, now + MAX_IDLE_S)
-        active = self._active
+        wake = min(self._next_heartbeat_s, self._stream.next_s, now + MAX_IDLE_S)
+        active = self._commands.active
         if active is not None:
             wake = min(wake, active.request.deadline_s)
             if active.acked_at is None:
@@ -791,7 +649,7 @@ class MavlinkLink:
             self._armed_since_s = None
         elif self._armed_since_s is None:
             self._armed_since_s = now
-        active = self._active
+        active = self._commands.active
         if active is None or active.sends == 0:
             return
         if active.acked_at is not None:
@@ -931,7 +789,7 @@ class MavlinkLink:
                 read.values[name] = value
 
     def _on_command_ack(self, msg: Any, now: float) -> None:
-        active = self._active
+        active = self._commands.active
         if active is None or msg.command != active.request.command:
             return
         if msg.target_system not in (0, self._source_system):
@@ -941,14 +799,14 @@ class MavlinkLink:
             if active.acked_at is None:
                 active.acked_at = now
                 if active.request.verify is None:
-                    self._finish(active, None)
+                    self._commands.finish(active, None)
                 elif active.heard_since_send:
                     self._check_verify(active, now)  # the state may show it already
         elif result == MAV_RESULT_IN_PROGRESS:
             active.sent_at = now  # still working on it: do not resend yet
         else:
             name = MAV_RESULT_NAMES.get(result, str(result))
-            self._finish(
+            self._commands.finish(
                 active,
                 CommandRejected(self.vehicle_id, f"{active.request.label} refused: {name}"),
             )
@@ -976,16 +834,16 @@ class MavlinkLink:
         assert active.acked_at is not None
         if isinstance(verify, VerifyArmed):
             if self._armed == verify.armed:
-                self._finish(active, None)
+                self._commands.finish(active, None)
         elif isinstance(verify, VerifyMode):
             assert self._custom_mode is not None
             since_ack = now - active.acked_at
             if verify.request.matches(self._autopilot, self._custom_mode):
                 active.mode_seen = True
                 if since_ack >= verify.settle_s:
-                    self._finish(active, None)
+                    self._commands.finish(active, None)
             elif active.mode_seen or since_ack > MODE_ACK_GRACE_S:
-                self._finish(
+                self._commands.finish(
                     active,
                     CommandRejected(
                         self.vehicle_id,
@@ -995,14 +853,7 @@ class MavlinkLink:
                 )
 
     def _service_command(self, now: float) -> None:
-        if self._active is None:
-            while self._pending:
-                request = self._pending.popleft()
-                if not request.result.set_running_or_notify_cancel():
-                    continue
-                self._active = _ActiveCommand(request)
-                break
-        active = self._active
+        active = self._commands.current()
         if active is None:
             return
         request = active.request
@@ -1011,13 +862,15 @@ class MavlinkLink:
                 reason = "acknowledged but not confirmed by the heartbeat in time"
             else:
                 reason = f"no COMMAND_ACK after {active.sends} send(s)"
-            self._finish(active, CommandTimeout(self.vehicle_id, f"{request.label}: {reason}"))
+            self._commands.finish(
+                active, CommandTimeout(self.vehicle_id, f"{request.label}: {reason}")
+            )
             self._service_command(now)  # start the next one right away
             return
         if active.acked_at is not None or now - active.sent_at < self._command_timeout_s:
             return
         if active.sends > self._command_retries:
-            self._finish(
+            self._commands.finish(
                 active,
                 CommandTimeout(
                     self.vehicle_id, f"{request.label}: no COMMAND_ACK after {active.sends} sends"
@@ -1036,7 +889,7 @@ class MavlinkLink:
                 *request.params,
             )
         except (struct.error, TypeError, ValueError, OverflowError) as e:
-            self._finish(
+            self._commands.finish(
                 active, BridgeError(self.vehicle_id, f"{request.label}: cannot encode: {e}")
             )
             return
@@ -1044,13 +897,6 @@ class MavlinkLink:
         self._counts["commands_sent"] += 1
         active.sends += 1
         active.sent_at = now
-
-    def _finish(self, active: _ActiveCommand, error: BridgeError | None) -> None:
-        if self._active is active:
-            self._active = None
-        # Answered after the next publish, so that a caller who gets the answer already
-        # sees the telemetry that caused it (armed after arm(), the reverted mode, ...).
-        self._answers.append((active.request.result, None, error))
 
     # ---- parameters --------------------------------------------------------------
 
@@ -1069,7 +915,7 @@ class MavlinkLink:
             exhausted = all(read.sends_of(n) >= max_sends for n in open_names)
             if now >= read.request.deadline_s or not open_names or (exhausted and not waiting):
                 self._param_reads.remove(read)
-                self._answers.append((read.request.result, dict(read.values), None))
+                self._answer(read.request.result, dict(read.values), None)
                 continue
             due = [n for n in open_names if n not in waiting and read.sends_of(n) < max_sends]
             due.sort(key=lambda n: read.sent_at.get(n, -math.inf))  # never sent first
@@ -1091,8 +937,8 @@ class MavlinkLink:
         if not request.result.set_running_or_notify_cancel():
             return
         if self._install is not None:
-            self._answers.append(
-                (request.result, None, BridgeError(self.vehicle_id, "a key is being installed"))
+            self._answer(
+                request.result, None, BridgeError(self.vehicle_id, "a key is being installed")
             )
             return
         signing = self._mav.signing
@@ -1179,12 +1025,12 @@ class MavlinkLink:
         if error is None:
             signing.allow_unsigned_callback = None  # from now on only signed with the key
             first = now if install.first_sent_at is None else install.first_sent_at
-            self._answers.append((install.request.result, (now - first, install.sends), None))
+            self._answer(install.request.result, (now - first, install.sends), None)
             return
         signing.secret_key, signing.sign_outgoing, signing.allow_unsigned_callback = (
             install.previous
         )
-        self._answers.append((install.request.result, None, error))
+        self._answer(install.request.result, None, error)
 
     # ---- the world frame ------------------------------------------------------------
 
@@ -1216,7 +1062,7 @@ class MavlinkLink:
     def _service_world_frame(self, now: float) -> None:
         """Ask for the EKF origin and the home until known (and the origin again now and
         then, the home after each arming), and share the world origin where allowed."""
-        active = self._active
+        active = self._commands.active
         if active is not None and active.request.command == MAV_CMD_REQUEST_MESSAGE:
             return  # its COMMAND_ACK could not be told from ours
         if now >= self._next_origin_request_s:
@@ -1319,9 +1165,7 @@ class MavlinkLink:
             self._mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)
         )
         self._counts["heartbeats_sent"] += 1
-        self._next_heartbeat_s += HEARTBEAT_PERIOD_S
-        if self._next_heartbeat_s <= now:
-            self._next_heartbeat_s = now + HEARTBEAT_PERIOD_S
+        self._next_heartbeat_s = next_on_grid(self._next_heartbeat_s, HEARTBEAT_PERIOD_S, now)
 
     def _start_or_update_stream(self, setpoint: Setpoint, now: float) -> None:
         try:
@@ -1330,18 +1174,11 @@ class MavlinkLink:
             self._counts["rejected_messages"] += 1
             _log.error("%s: setpoint dropped: %s", self.vehicle_id, e)
             return
-        self._setpoint_wire = wire
-        if self._streaming_since_s is None:
-            self._streaming_since_s = now
-            self._next_setpoint_s = now  # a new stream goes out at once
-        elif self._last_setpoint_s is None or now - self._last_setpoint_s >= 0.5 * (
-            self._setpoint_period_s
-        ):
-            self._next_setpoint_s = now  # a fresh setpoint goes out now, not at the next tick
+        self._stream.update(wire, now)
 
     def _service_setpoint(self, now: float) -> None:
-        wire = self._setpoint_wire
-        if wire is None or now < self._next_setpoint_s:
+        wire = self._stream.due(now)
+        if wire is None:
             return
         self._send(
             self._mav.set_position_target_local_ned_encode(
@@ -1359,13 +1196,7 @@ class MavlinkLink:
                 0.0,
             )
         )
-        if self._last_setpoint_s is not None:
-            self._max_setpoint_gap_s = max(self._max_setpoint_gap_s, now - self._last_setpoint_s)
-        self._last_setpoint_s = now
-        self._setpoints_sent += 1
-        self._next_setpoint_s += self._setpoint_period_s  # a steady grid, not drifting
-        if self._next_setpoint_s <= now:  # fell behind by a whole period: restart the grid
-            self._next_setpoint_s = now + self._setpoint_period_s
+        self._stream.advance(now)
 
     def _send_vision(self, pose: Pose) -> None:
         try:
@@ -1434,8 +1265,8 @@ class MavlinkLink:
             battery_voltage_v=self._battery_voltage_v,
             last_heartbeat_s=self._last_heartbeat_s,
             link_ok=False,  # computed by the reader from the heartbeat age
-            setpoints_sent=self._setpoints_sent,
-            max_setpoint_gap_s=self._max_setpoint_gap_s,
+            setpoints_sent=self._stream.sent,
+            max_setpoint_gap_s=self._stream.max_gap_s,
             time_s=now,
             not_ready=self._not_ready(estimator),
             taking_off=self._taking_off(),
@@ -1447,7 +1278,7 @@ class MavlinkLink:
             **self._counts,
             wrongly_signed=int(self._mav.signing.badsig_count),
             ekf_flags=self._ekf_flags,
-            streaming_since_s=self._streaming_since_s,
+            streaming_since_s=self._stream.since_s,
             home_altitude_amsl_m=self._home_amsl_m,
             home_altitude_time_s=self._home_amsl_time_s,
             armed_since_s=self._armed_since_s,
@@ -1455,20 +1286,6 @@ class MavlinkLink:
             time_s=now,
         )
         return LinkSnapshot(telemetry, stats, alive)
-
-    def _publish(self, now: float, *, alive: bool) -> None:
-        snapshot = self._build_snapshot(now, alive=alive)
-        with self._published_cond:
-            self.snapshot = snapshot  # one reference swap; readers never lock
-            self._published_cond.notify_all()
-        answers, self._answers = self._answers, []
-        for future, value, error in answers:
-            if future.done():
-                continue
-            if error is None:
-                future.set_result(value)
-            else:
-                future.set_exception(error)
 
 
 __all__ = [
@@ -1480,9 +1297,6 @@ __all__ = [
     "MavlinkStats",
     "ReadParameters",
     "SendOrigin",
-    "SendVision",
-    "StopStream",
-    "StreamSetpoint",
     "UseWorldFrame",
     "VerifyArmed",
     "VerifyMode",
