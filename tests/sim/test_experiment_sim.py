@@ -283,16 +283,20 @@ def test_obstacle_stands_still_until_obstacle_go_then_moves_at_its_velocity(
 def test_dropout_leaves_the_body_out_for_its_duration(
     rig: RigProcess, stream: SimStreamReader
 ) -> None:
-    next_frame(stream)
+    before = next_frame(stream)  # captured before the dropout began
     assert rig.command("mocap-dropout cf1 0.3") == "ok mocap-dropout cf1 0.3"
     gone = frames_until(stream, lambda f: body(f, "cf1") is None, 1.0, "cf1 to disappear")[-1]
     during = frames_until(stream, lambda f: body(f, "cf1") is not None, 1.0, "cf1 to return")
-    back = during[-1]
-    assert back.capture_time_s is not None and gone.capture_time_s is not None
-    assert back.capture_time_s - gone.capture_time_s == pytest.approx(0.3, abs=0.04)
+    missing, back = [gone, *during[:-1]], during[-1]
+    # On the server's clock, whatever its speed: the dropout began after `before` was
+    # captured and no sooner than `gone`'s capture, and lasts 0.3 s from then.
+    start_s, gone_s, end_s = before.capture_time_s, gone.capture_time_s, back.capture_time_s
+    assert start_s is not None and gone_s is not None and end_s is not None
+    assert end_s - start_s >= 0.3  # back no sooner than 0.3 s after it began
+    missing_s = [f.capture_time_s for f in missing]
+    assert all(t is not None and t - gone_s < 0.3 for t in missing_s)  # and no later
     assert all(body(f, "cf2") is not None and body(f, "box") is not None for f in during)
-    dropped = rig.state()["mocap"]["counts"]["bodies_dropped"]
-    assert dropped == len(during) and 25 <= dropped <= 35
+    assert rig.state()["mocap"]["counts"]["bodies_dropped"] == len(missing)
 
 
 def test_occlusion_flags_the_body_until_restored(rig: RigProcess, stream: SimStreamReader) -> None:

@@ -10,6 +10,7 @@ import socket
 import struct
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from groundstation.errors import ConfigError
 from sim.crazyflie import CrazyflieConfig, CrazyflieSimServer
 from sim.mocap import (
     CONTROL,
+    HEADER,
     BodySample,
     MocapFrameBuilder,
     SimMocapServer,
@@ -182,58 +184,104 @@ def test_dropouts_nan_frames_swaps_and_renames_last_as_asked() -> None:
         builder.nan_frames("a", 0)
 
 
-class Client:
-    """A bare FLMC subscriber for the server tests."""
+class ManualClock:
+    """The server's clock, stepped by the test (s)."""
 
-    def __init__(self, server: tuple[str, int]) -> None:
+    def __init__(self, now_s: float = 100.0) -> None:
+        self.now_s = now_s
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+class Client:
+    """A bare FLMC subscriber (or fixed destination) of a server stepped by hand."""
+
+    def __init__(self, server: tuple[str, int], sock: socket.socket | None = None) -> None:
         self.server = server
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.05)
+        if sock is None:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind(("127.0.0.1", 0))
+        self.sock = sock
 
     def send(self, magic: bytes) -> None:
         self.sock.sendto(CONTROL.pack(magic, 1, 0), self.server)
 
-    def frames(self, duration_s: float) -> list[RawFrame]:
-        out, end = [], time.monotonic() + duration_s
-        while time.monotonic() < end:
+    def take(self) -> list[RawFrame]:
+        """Every frame sent so far (the server sent them before this is called; loopback
+        delivery gets a short grace), with the server-side latency (send - capture)."""
+        out = []
+        self.sock.settimeout(0.05)
+        while True:
             try:
                 data = self.sock.recv(65535)
             except TimeoutError:
-                continue
-            out.append(decode_flmc(data, time.monotonic(), offset_s=0.0))
-        return out
+                return out
+            send_s = HEADER.unpack_from(data)[5]  # received as sent: server-side latency
+            out.append(decode_flmc(data, send_s, offset_s=0.0))
 
     def close(self) -> None:
         self.sock.close()
 
 
+def run_for(server: SimMocapServer, clock: ManualClock, duration_s: float, dt_s: float) -> None:
+    """Turn the server's loop by hand through ``duration_s`` of its time, ``dt_s`` a turn."""
+    for _ in range(round(duration_s / dt_s)):
+        clock.now_s += dt_s
+        server.run_once()
+
+
+def request(server: SimMocapServer, client: Client, magic: bytes = b"FLMS") -> None:
+    """Send a request and turn the loop (no time passes) until the server has read it."""
+
+    def seen() -> tuple[int, int, int]:
+        state = server.state()
+        return state.counts.subscriptions, state.counts.malformed_requests, len(state.subscribers)
+
+    before = seen()
+    client.send(magic)
+    for _ in range(100):  # bounded: each turn waits up to 0.1 s for the datagram
+        server.run_once(0.1)
+        if seen() != before:
+            return
+    pytest.fail(f"the server did not read {magic!r}")
+
+
 def test_server_streams_to_subscribers_at_its_rate(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(mocap_module, "SUBSCRIPTION_TIMEOUT_S", 0.3)
-    server = SimMocapServer(lambda: {"a": BodySample((0.0, 0.0, 1.0))}, rate_hz=100.0)
-    server.start()
+    clock = ManualClock()
+    server = SimMocapServer(lambda: {"a": BodySample((0.0, 0.0, 1.0))}, rate_hz=100.0, clock=clock)
+    server.open()
     client = Client(server.address)
     try:
-        assert client.frames(0.1) == []  # nothing before subscribing
-        client.send(b"FLMS")
-        frames = client.frames(0.25)  # within the (shortened) subscription
-        assert 20 <= len(frames) <= 27
+        run_for(server, clock, 0.1, 0.01)
+        assert client.take() == []  # nothing before subscribing
+        assert server.state().counts.frames_built == 10  # at t0 + 0.01, ..., t0 + 0.1
+        request(server, client)
+        subscribed_s = clock.now_s
+        run_for(server, clock, 0.25, 0.01)
+        frames = client.take()
+        assert len(frames) == 25  # one a period
         numbers = [f.frame_number for f in frames]
-        assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))  # no gaps
+        assert numbers == list(range(10, 35))  # no gaps
         gaps = np.diff([f.capture_time_s for f in frames])
-        assert np.median(gaps) == pytest.approx(0.01, abs=0.002)
-        latency = [f.latency_s for f in frames]
-        assert float(np.median(latency)) < 0.01  # shared clock on one host
-        client.send(b"XXXX")
-        wait_until(lambda: server.state().counts.malformed_requests == 1, 1.0, "bad request")
-        client.frames(0.3)  # not renewed: the subscription lapses after 0.3 s
-        assert client.frames(0.2) == []
-        client.send(b"FLMS")
-        assert client.frames(0.2)
-        client.send(b"FLMU")
-        client.frames(0.05)
-        assert client.frames(0.15) == []
+        np.testing.assert_allclose(gaps, 0.01, atol=1e-9)
+        assert all(f.latency_s == 0.0 for f in frames)  # sent as captured
+        request(server, client, b"XXXX")
+        assert server.state().counts.malformed_requests == 1
+        run_for(server, clock, 0.1, 0.01)  # not renewed: the subscription lapses after 0.3 s
+        last = client.take()[-1]
+        assert last.capture_time_s is not None
+        assert 0.29 < last.capture_time_s - subscribed_s <= 0.3 + 1e-9
         assert server.state().subscribers == ()
+        run_for(server, clock, 0.2, 0.01)
+        assert client.take() == []
+        request(server, client)
+        run_for(server, clock, 0.05, 0.01)
+        assert len(client.take()) == 5
+        request(server, client, b"FLMU")
+        run_for(server, clock, 0.05, 0.01)
+        assert client.take() == [] and server.state().subscribers == ()
     finally:
         client.close()
         server.stop()
@@ -242,34 +290,58 @@ def test_server_streams_to_subscribers_at_its_rate(monkeypatch: pytest.MonkeyPat
 def test_server_latency_rate_and_pause_on_demand() -> None:
     receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     receiver.bind(("127.0.0.1", 0))
+    clock = ManualClock()
     server = SimMocapServer(
         lambda: {"a": BodySample((0.0, 0.0, 1.0))},
         rate_hz=100.0,
         destinations=[receiver.getsockname()],
+        clock=clock,
     )
-    server.start()
-    client = Client(server.address)
-    client.sock.close()
-    client.sock = receiver
-    receiver.settimeout(0.05)
+    server.open()
+    client = Client(server.address, receiver)
     try:
+        run_for(server, clock, 0.05, 0.01)
+        assert len(client.take()) == 5  # a fixed destination needs no subscription
         server.set_latency(0.04)
-        client.frames(0.1)  # frames captured before the change
-        frames = client.frames(0.3)
-        assert frames and all(0.035 <= (f.latency_s or 0.0) <= 0.06 for f in frames)
+        run_for(server, clock, 0.3, 0.001)
+        frames = client.take()
+        assert len(frames) == 26  # 30 captured, the last 4 still held back
+        assert all(f.latency_s == pytest.approx(0.04, abs=0.0011) for f in frames)
         server.set_latency(0.0)
         server.set_rate(20.0)
-        client.frames(0.1)
-        assert 8 <= len(client.frames(0.5)) <= 12
+        run_for(server, clock, 0.1, 0.001)  # what was held back, then the new grid
+        client.take()
+        run_for(server, clock, 0.5, 0.001)
+        frames = client.take()
+        assert len(frames) == 10
+        gaps = np.diff([f.capture_time_s for f in frames])
+        np.testing.assert_allclose(gaps, 0.05, atol=0.0011)
         server.pause()
-        client.frames(0.1)
-        assert client.frames(0.2) == []
+        run_for(server, clock, 0.2, 0.001)
+        assert client.take() == []
         state = server.state()
         assert state.paused and state.rate_hz == 20.0 and state.subscribers[0].fixed
         with pytest.raises(ConfigError):
             server.set_rate(0.0)
     finally:
         client.close()
+        server.stop()
+
+
+def test_server_calls_from_another_thread_wait_for_the_next_turn() -> None:
+    clock = ManualClock()
+    server = SimMocapServer(lambda: {"a": BodySample((0.0, 0.0, 1.0))}, clock=clock)
+    server.open()
+    try:
+        with ThreadPoolExecutor(1) as pool:
+            paused = pool.submit(server.pause)
+            for _ in range(100):  # bounded: until the call has been run on a turn
+                server.run_once(0.1)
+                if paused.done():
+                    break
+            paused.result(5.0)
+        assert server.state().paused
+    finally:
         server.stop()
 
 
