@@ -53,15 +53,12 @@ import math
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import Future
-from concurrent.futures import TimeoutError as FutureTimeoutError
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from bridges.base import (
     BridgeError,
-    CommandTimeout,
     FlightMode,
     LinkLost,
     Pose,
@@ -75,14 +72,11 @@ from bridges.crazyflie.link import (
     CrazyflieLink,
     CrazyflieSnapshot,
     CrazyflieStats,
-    ForwardPose,
-    StopStream,
-    StreamSetpoint,
 )
+from bridges.iothread import ForwardPose, StopStream, StreamSetpoint
 from bridges.kinds import BridgeSettings
 
 CLOSE_JOIN_TIMEOUT_S = 3.0
-_ANSWER_MARGIN_S = 1.0
 _DRIVERS_LOCK = threading.Lock()
 
 
@@ -508,14 +502,7 @@ class CrazyflieBridge:
 
     def _command(self, action: str, timeout_s: float, *, height_m: float = 0.0) -> None:
         link = self._require_link()
-        deadline = self._clock() + timeout_s
-        result: Future[None] = Future()
-        link.post(CommandRequest(action, deadline, result, height_m))
-        wait_s = max(0.0, deadline - self._clock()) + _ANSWER_MARGIN_S
-        try:
-            result.result(timeout=wait_s)
-        except FutureTimeoutError as e:
-            raise CommandTimeout(self.vehicle_id, f"{action}: the I/O thread did not answer") from e
+        link.ask(CommandRequest(action, height_m, deadline_s=self._clock() + timeout_s), action)
 
 
 if TYPE_CHECKING:  # mypy checks that the class implements the protocol

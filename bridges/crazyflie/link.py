@@ -4,7 +4,9 @@
 link, sets up the log blocks, and makes every cflib call (commander, high-level
 commander, extpos, supervisor, param). cflib's own threads (its incoming-packet
 handler, the UDP/radio driver, the ping thread) only run the callbacks registered here,
-and each callback does nothing but put an immutable event into the thread's inbox.
+and each callback does nothing but put an immutable event into the thread's inbox
+(which wakes it). The inbox, the cycle, the published snapshot and the answers are
+those of the :class:`~bridges.iothread.IoThread` base.
 
 Each cycle the thread applies every event and request in its inbox, runs the command in
 progress (send, resend, verify against the supervisor bitfield from the log, deadline),
@@ -21,13 +23,9 @@ every ``status_period_ms``. A Crazyflie log packet holds at most 26 bytes of dat
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import queue
-import threading
 from collections.abc import Callable, Mapping
-from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,14 +43,24 @@ from bridges.base import (
 )
 from bridges.crazyflie import codec
 from bridges.crazyflie.codec import SupervisorState
+from bridges.iothread import (
+    MAX_IDLE_S,
+    ActiveCommand,
+    Answered,
+    CommandQueue,
+    ForwardPose,
+    IoThread,
+    SetpointStream,
+    StopStream,
+    StreamSetpoint,
+    next_on_grid,
+)
 
 _log = logging.getLogger(__name__)
 
 ESTOP_WATCHDOG_PERIOD_S = 0.25
 """Period of the supervisor's emergency-stop watchdog packet (the firmware stops the
 motors 1 s after the last one)."""
-MAX_IDLE_S = 0.05
-"""The loop publishes at least this often, even with nothing to do."""
 HOLD_DURATION_S = 1.0
 """Duration of the high-level go-to that brakes into a hover (HOLD, stop_setpoints)."""
 LANDED_HEIGHT_M = 0.1
@@ -153,41 +161,18 @@ class CrazyflieSnapshot:
 
 
 @dataclass(frozen=True, slots=True)
-class CommandRequest:
-    """One command, answered through ``result``.
+class CommandRequest(Answered[None]):
+    """One command, answered through ``result`` (None, or a :class:`BridgeError`) by
+    ``deadline_s``.
 
     Attributes:
         action: ``"arm"``, ``"disarm"``, ``"takeoff"``, ``"guided"``, ``"hold"``,
             ``"land"`` or ``"kill"``.
-        deadline_s: Station time after which it has failed.
-        result: Resolved with None, or failed with a :class:`BridgeError`.
         height_m: Takeoff height above the current ground (``"takeoff"`` only).
     """
 
     action: str
-    deadline_s: float
-    result: Future[None]
     height_m: float = 0.0
-
-
-@dataclass(frozen=True, slots=True)
-class StreamSetpoint:
-    setpoint: Setpoint
-
-
-@dataclass(frozen=True, slots=True)
-class StopStream:
-    pass
-
-
-@dataclass(frozen=True, slots=True)
-class ForwardPose:
-    pose: Pose
-
-
-@dataclass(frozen=True, slots=True)
-class Shutdown:
-    pass
 
 
 # ---- events posted by cflib's callbacks ------------------------------------------------
@@ -225,7 +210,6 @@ _Item = (
     | StreamSetpoint
     | StopStream
     | ForwardPose
-    | Shutdown
     | _LinkEvent
     | _LogData
     | _LogFailed
@@ -240,18 +224,10 @@ _MODE_NAMES = {
 }
 
 
-class _Active:
-    """I/O-thread-only state of the command in progress."""
-
-    __slots__ = ("request", "sends", "sent_at")
-
-    def __init__(self, request: CommandRequest) -> None:
-        self.request = request
-        self.sends = 0
-        self.sent_at = -math.inf
+_Active = ActiveCommand[CommandRequest]
 
 
-class CrazyflieLink:
+class CrazyflieLink(IoThread[CrazyflieSnapshot, _Item]):
     """The I/O thread of one Crazyflie; created and driven by ``CrazyflieBridge``.
 
     Args:
@@ -296,11 +272,9 @@ class CrazyflieLink:
         max_yaw_rate_dps: float,
         params: Mapping[str, float],
     ) -> None:
-        self.vehicle_id = vehicle_id
+        super().__init__(vehicle_id, thread_name=f"crazyflie-{vehicle_id}", clock=clock)
         self.uri = uri
         self._factory = crazyflie_factory
-        self._clock = clock
-        self._setpoint_period_s = 1.0 / setpoint_rate_hz
         self._extpos_period_s = 1.0 / extpos_rate_hz
         self._send_orientation = send_orientation
         self._estop_watchdog = estop_watchdog
@@ -313,12 +287,6 @@ class CrazyflieLink:
         self._land_speed = land_speed_mps
         self._max_yaw_rate = max_yaw_rate_dps
         self._params = dict(params)
-        self._inbox: queue.SimpleQueue[_Item] = queue.SimpleQueue()
-        self._published_cond = threading.Condition()
-        self._thread = threading.Thread(
-            target=self._run, name=f"crazyflie-{vehicle_id}", daemon=True
-        )
-        self.fatal_error: BaseException | None = None
         self.failure_cause: BaseException | None = None
         """The cflib exception that made the link fail (set before the failure is
         published), or None."""
@@ -341,12 +309,7 @@ class CrazyflieLink:
         self._latency_ms: float | None = None
         self._quality: float | None = None
         self._mode = FlightMode.OTHER
-        self._setpoint: Setpoint | None = None
-        self._streaming_since_s: float | None = None
-        self._next_setpoint_s = math.inf
-        self._last_setpoint_s: float | None = None
-        self._setpoints_sent = 0
-        self._max_gap_s = 0.0
+        self._stream: SetpointStream[Setpoint] = SetpointStream(1.0 / setpoint_rate_hz)
         self._pending_pose: Pose | None = None
         self._next_extpos_s = -math.inf
         self._estop_on = False
@@ -355,83 +318,18 @@ class CrazyflieLink:
         self._disarm_sends = 0
         self._next_disarm_s = -math.inf
         self._warned: set[str] = set()
-        self._pending: list[CommandRequest] = []
-        self._active: _Active | None = None
-        self._answers: list[tuple[Future[None], BridgeError | None]] = []
+        self._commands: CommandQueue[CommandRequest, _Active] = CommandQueue(_Active, self._answer)
         self.snapshot = self._build_snapshot(clock(), alive=True)
-
-    # ---- called from other threads -----------------------------------------------
-
-    def start(self) -> None:
-        """Start the I/O thread (it opens the link at once)."""
-        self._thread.start()
-
-    @property
-    def alive(self) -> bool:
-        """Whether the I/O thread is running."""
-        return self._thread.is_alive()
-
-    def post(self, request: CommandRequest | StreamSetpoint | StopStream | ForwardPose) -> None:
-        """Hand a request to the I/O thread.
-
-        Raises:
-            BridgeError: If the I/O thread is not running.
-        """
-        if not self._thread.is_alive():
-            if self.fatal_error is not None:
-                raise BridgeError(self.vehicle_id, f"I/O thread failed: {self.fatal_error!r}")
-            raise BridgeError(self.vehicle_id, "link is closed")
-        self._inbox.put(request)
-
-    def wait_for(self, predicate: Callable[[CrazyflieSnapshot], bool], deadline_s: float) -> bool:
-        """Wait until a published snapshot satisfies ``predicate`` or the deadline passes."""
-        with self._published_cond:
-            while True:
-                if predicate(self.snapshot):
-                    return True
-                remaining = deadline_s - self._clock()
-                if remaining <= 0.0 or not self._thread.is_alive():
-                    return bool(predicate(self.snapshot))
-                self._published_cond.wait(min(remaining, 0.1))
-
-    def stop(self, join_timeout_s: float) -> None:
-        """Stop the thread (which closes the cflib link), joined within the timeout."""
-        if self._thread.is_alive():
-            self._inbox.put(Shutdown())
-            self._thread.join(join_timeout_s)
-            if self._thread.is_alive():
-                _log.warning(
-                    "%s: I/O thread did not stop within %.1f s", self.vehicle_id, join_timeout_s
-                )
 
     # ---- cflib callbacks (cflib's threads): post and return --------------------------
 
     def _post_link(self, kind: str, message: str = "") -> None:
-        self._inbox.put(_LinkEvent(kind, message, self._clock()))
+        self._put(_LinkEvent(kind, message, self._clock()))
 
     def _post_log(self, block: str, data: Mapping[str, float]) -> None:
-        self._inbox.put(_LogData(block, dict(data), self._clock()))
+        self._put(_LogData(block, dict(data), self._clock()))
 
     # ---- the I/O thread -------------------------------------------------------------
-
-    def _run(self) -> None:
-        try:
-            self._open()
-            self._loop()
-        except BaseException as e:  # recorded, every waiter is told, then the thread ends
-            self.fatal_error = e
-            _log.exception("%s: I/O thread failed", self.vehicle_id)
-        finally:
-            self._close_cflib()
-            if self._phase not in ("failed", "lost"):
-                self._phase = "closed"
-            self._fail_all(self._dead_error(), drain_inbox=True)
-            self._publish(self._clock(), alive=False)
-
-    def _dead_error(self) -> BridgeError:
-        if self.fatal_error is not None:
-            return BridgeError(self.vehicle_id, f"I/O thread failed: {self.fatal_error!r}")
-        return BridgeError(self.vehicle_id, "link is closed")
 
     def _open(self) -> None:
         try:
@@ -442,10 +340,10 @@ class CrazyflieLink:
             cf.connection_lost.add_callback(lambda uri, msg: self._post_link("lost", msg))
             stats = cf.link_statistics
             stats.latency_updated.add_callback(
-                lambda ms: self._inbox.put(_Statistic("latency", float(ms), self._clock()))
+                lambda ms: self._put(_Statistic("latency", float(ms), self._clock()))
             )
             stats.link_quality_updated.add_callback(
-                lambda pct: self._inbox.put(_Statistic("quality", float(pct), self._clock()))
+                lambda pct: self._put(_Statistic("quality", float(pct), self._clock()))
             )
             self._cf = cf
             cf.open_link(self.uri)
@@ -455,47 +353,34 @@ class CrazyflieLink:
             self._phase = "failed"
             self._error = f"cannot open {self.uri}: {e!r}"
 
-    def _close_cflib(self) -> None:
+    def _close(self) -> None:
         cf, self._cf = self._cf, None
-        if cf is None:
-            return
-        try:
-            # cflib sends a zero-thrust setpoint first: the motors stop.
-            cf.close_link()
-        except Exception as e:  # closing must not fail the shutdown
-            _log.warning("%s: close_link: %r", self.vehicle_id, e)
-
-    def _loop(self) -> None:
-        while True:
-            now = self._clock()
-            timeout = max(0.0, min(self._next_wakeup(now) - now, MAX_IDLE_S))
+        if cf is not None:
             try:
-                item: _Item | None = self._inbox.get(timeout=timeout)
-            except queue.Empty:
-                item = None
-            while item is not None:
-                if isinstance(item, Shutdown):
-                    return
-                self._apply(item)
-                try:
-                    item = self._inbox.get_nowait()
-                except queue.Empty:
-                    item = None
-            now = self._clock()
-            self._service_command(now)
-            self._service_setpoint(now)
-            self._service_extpos(now)
-            self._service_estop(now)
-            self._service_landing(now)
-            self._publish(now, alive=True)
+                # cflib sends a zero-thrust setpoint first: the motors stop.
+                cf.close_link()
+            except Exception as e:  # closing must not fail the shutdown
+                _log.warning("%s: close_link: %r", self.vehicle_id, e)
+        if self._phase not in ("failed", "lost"):
+            self._phase = "closed"
+
+    def _service(self, now: float) -> None:
+        self._service_command(now)
+        self._service_setpoint(now)
+        self._service_extpos(now)
+        self._service_estop(now)
+        self._service_landing(now)
+
+    def _fail_work(self, error: BridgeError) -> None:
+        self._commands.fail(error)
 
     def _next_wakeup(self, now: float) -> float:
-        wake = min(self._next_setpoint_s, self._next_estop_s, now + MAX_IDLE_S)
+        wake = min(self._stream.next_s, self._next_estop_s, now + MAX_IDLE_S)
         if self._pending_pose is not None:
             wake = min(wake, self._next_extpos_s)
         return wake
 
-    def _apply(self, item: _Item) -> None:
+    def _apply(self, item: _Item, now: float) -> None:
         if isinstance(item, _LogData):
             self._on_log(item)
         elif isinstance(item, _Statistic):
@@ -505,7 +390,7 @@ class CrazyflieLink:
             else:
                 self._quality = item.value
         elif isinstance(item, StreamSetpoint):
-            self._start_or_update_stream(item.setpoint)
+            self._start_or_update_stream(item.setpoint, now)
         elif isinstance(item, StopStream):
             self._stop_stream(hold=True)
         elif isinstance(item, ForwardPose):
@@ -513,7 +398,7 @@ class CrazyflieLink:
                 self._counts["extpos_superseded"] += 1
             self._pending_pose = item.pose
         elif isinstance(item, CommandRequest):
-            self._pending.append(item)
+            self._commands.submit(item)
         elif isinstance(item, _LinkEvent):
             self._on_link_event(item)
         elif isinstance(item, _LogFailed):
@@ -528,14 +413,12 @@ class CrazyflieLink:
         elif event.kind == "failed":
             self._phase = "failed"
             self._error = event.message or "connection failed"
-            self._fail_all(LinkLost(self.vehicle_id, f"connection failed: {self._error}"))
+            self._commands.fail(LinkLost(self.vehicle_id, f"connection failed: {self._error}"))
         elif event.kind == "lost":
             self._phase = "lost"
             self._error = event.message or "connection lost"
-            self._setpoint = None
-            self._streaming_since_s = None
-            self._next_setpoint_s = math.inf
-            self._fail_all(LinkLost(self.vehicle_id, f"link lost: {self._error}"))
+            self._stream.stop()
+            self._commands.fail(LinkLost(self.vehicle_id, f"link lost: {self._error}"))
 
     def _setup(self) -> None:
         """Once TOCs and parameters are in: parameters, then the two log blocks."""
@@ -562,7 +445,7 @@ class CrazyflieLink:
                     lambda ts, data, conf, block=block: self._post_log(block, data)
                 )
                 config.error_cb.add_callback(
-                    lambda conf, msg, block=block: self._inbox.put(_LogFailed(block, str(msg)))
+                    lambda conf, msg, block=block: self._put(_LogFailed(block, str(msg)))
                 )
                 cf.log.add_config(config)
                 config.start()
@@ -665,26 +548,14 @@ class CrazyflieLink:
 
     # ---- streaming -------------------------------------------------------------------
 
-    def _start_or_update_stream(self, setpoint: Setpoint) -> None:
+    def _start_or_update_stream(self, setpoint: Setpoint, now: float) -> None:
         if self._mode is not FlightMode.GUIDED or self._phase not in ("setup", "connected"):
             self._counts["setpoints_ignored_mode"] += 1
             return
-        self._setpoint = setpoint
-        now = self._clock()
-        if self._streaming_since_s is None:
-            self._streaming_since_s = now
-            self._next_setpoint_s = now
-        elif self._last_setpoint_s is None or now - self._last_setpoint_s >= 0.5 * (
-            self._setpoint_period_s
-        ):
-            self._next_setpoint_s = now
+        self._stream.update(setpoint, now)
 
     def _stop_stream(self, *, hold: bool) -> None:
-        was_streaming = self._streaming_since_s is not None
-        self._setpoint = None
-        self._streaming_since_s = None
-        self._next_setpoint_s = math.inf
-        self._last_setpoint_s = None
+        was_streaming = self._stream.stop()
         if not was_streaming or self._cf is None:
             return
         self._notify_stop()
@@ -692,8 +563,8 @@ class CrazyflieLink:
             self._hold_here()
 
     def _service_setpoint(self, now: float) -> None:
-        setpoint = self._setpoint
-        if setpoint is None or now < self._next_setpoint_s:
+        setpoint = self._stream.due(now)
+        if setpoint is None:
             return
         age = 0.0 if self._estimate_time_s is None else now - self._estimate_time_s
         try:
@@ -710,6 +581,7 @@ class CrazyflieLink:
             self._counts["setpoint_errors"] += 1
             _log.error("%s: setpoint not sent: %s", self.vehicle_id, e)
             wire = None
+        error: BridgeError | None = None
         if wire is not None:
             commander = self._cf.commander
             if isinstance(wire, codec.VelocityWorldCommand):
@@ -732,14 +604,7 @@ class CrazyflieLink:
                         0.0,
                     ),
                 )
-            if error is None:
-                if self._last_setpoint_s is not None:
-                    self._max_gap_s = max(self._max_gap_s, now - self._last_setpoint_s)
-                self._last_setpoint_s = now
-                self._setpoints_sent += 1
-        self._next_setpoint_s += self._setpoint_period_s  # a steady grid, not drifting
-        if self._next_setpoint_s <= now:
-            self._next_setpoint_s = now + self._setpoint_period_s
+        self._stream.advance(now, sent=wire is not None and error is None)  # on the grid
 
     def _service_extpos(self, now: float) -> None:
         pose = self._pending_pose
@@ -756,9 +621,8 @@ class CrazyflieLink:
             error = self._call("send_extpos", lambda: extpos.send_extpos(x, y, z))
         if error is None:
             self._counts["extpos_sent"] += 1
-        self._next_extpos_s += self._extpos_period_s  # a steady grid: no bursts
-        if self._next_extpos_s <= now:
-            self._next_extpos_s = now + self._extpos_period_s
+        # a steady grid: no bursts
+        self._next_extpos_s = next_on_grid(self._next_extpos_s, self._extpos_period_s, now)
 
     def _service_estop(self, now: float) -> None:
         if not self._estop_on or now < self._next_estop_s or self._phase != "connected":
@@ -794,29 +658,27 @@ class CrazyflieLink:
     # ---- commands -------------------------------------------------------------------
 
     def _service_command(self, now: float) -> None:
-        if self._active is None and self._pending:
-            request = self._pending.pop(0)
-            if request.result.set_running_or_notify_cancel():
-                self._active = _Active(request)
-        active = self._active
+        active = self._commands.current()
         if active is None:
             return
         request = active.request
         if self._phase in ("failed", "lost", "closed"):
-            self._finish(active, LinkLost(self.vehicle_id, f"{request.action}: link is down"))
+            self._commands.finish(
+                active, LinkLost(self.vehicle_id, f"{request.action}: link is down")
+            )
             return
         if active.sends == 0:
             error = self._precheck(request)
             if error is not None:
-                self._finish(active, error if isinstance(error, BridgeError) else None)
+                self._commands.finish(active, error if isinstance(error, BridgeError) else None)
                 return
         else:
             outcome = self._verify(active, now)
             if outcome is not False:
-                self._finish(active, outcome if isinstance(outcome, BridgeError) else None)
+                self._commands.finish(active, outcome if isinstance(outcome, BridgeError) else None)
                 return
         if now >= request.deadline_s:
-            self._finish(
+            self._commands.finish(
                 active,
                 CommandTimeout(
                     self.vehicle_id,
@@ -833,7 +695,7 @@ class CrazyflieLink:
             self._counts["commands_retried"] += 1
         error = self._send_command(request)
         if error is not None:
-            self._finish(active, error)
+            self._commands.finish(active, error)
             return
         active.sends += 1
         active.sent_at = now
@@ -939,29 +801,6 @@ class CrazyflieLink:
             return False
         return BridgeError(self.vehicle_id, f"unknown command {action!r}")
 
-    def _finish(self, active: _Active, error: BridgeError | None) -> None:
-        if self._active is active:
-            self._active = None
-        # Answered after the next publish, so that a caller who gets the answer already
-        # sees the telemetry that decided it.
-        self._answers.append((active.request.result, error))
-
-    def _fail_all(self, error: BridgeError, *, drain_inbox: bool = False) -> None:
-        if self._active is not None:
-            self._finish(self._active, error)
-        for request in self._pending:
-            if request.result.set_running_or_notify_cancel():
-                self._answers.append((request.result, error))
-        self._pending.clear()
-        # Only at the end of the thread: earlier, the inbox may hold the Shutdown.
-        while drain_inbox:
-            try:
-                item = self._inbox.get_nowait()
-            except queue.Empty:
-                break
-            if isinstance(item, CommandRequest) and item.result.set_running_or_notify_cancel():
-                self._answers.append((item.result, error))
-
     # ---- publishing ------------------------------------------------------------------
 
     def _mode_name(self) -> str:
@@ -973,7 +812,7 @@ class CrazyflieLink:
             return "LOCKED"
         if status.crashed:
             return "CRASHED"
-        if self._streaming_since_s is not None:
+        if self._stream.since_s is not None:
             return f"{base} (stream)"
         if status.hl_active:
             return f"{base} (high-level)"
@@ -1000,8 +839,8 @@ class CrazyflieLink:
             battery_voltage_v=self._battery_v,
             last_heartbeat_s=self._last_rx_s,
             link_ok=False,  # computed by the reader from the age of the last packet
-            setpoints_sent=self._setpoints_sent,
-            max_setpoint_gap_s=self._max_gap_s,
+            setpoints_sent=self._stream.sent,
+            max_setpoint_gap_s=self._stream.max_gap_s,
             time_s=now,
         )
         estimate = self._estimate_cf
@@ -1015,25 +854,10 @@ class CrazyflieLink:
             estimate_cf_m=None
             if estimate is None
             else (float(estimate[0]), float(estimate[1]), float(estimate[2])),
-            streaming_since_s=self._streaming_since_s,
+            streaming_since_s=self._stream.since_s,
             time_s=now,
         )
         return CrazyflieSnapshot(telemetry, stats, alive, self._last_rx_s, self._status_time_s)
-
-    def _publish(self, now: float, *, alive: bool) -> None:
-        snapshot = self._build_snapshot(now, alive=alive)
-        with self._published_cond:
-            self.snapshot = snapshot  # one reference swap; readers never lock
-            self._published_cond.notify_all()
-        answers, self._answers = self._answers, []
-        for future, error in answers:
-            if future.done():
-                continue
-            if error is None:
-                future.set_result(None)
-            else:
-                with contextlib.suppress(Exception):
-                    future.set_exception(error)
 
 
 __all__ = [
@@ -1042,7 +866,4 @@ __all__ = [
     "CrazyflieLink",
     "CrazyflieSnapshot",
     "CrazyflieStats",
-    "ForwardPose",
-    "StopStream",
-    "StreamSetpoint",
 ]
