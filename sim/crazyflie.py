@@ -80,6 +80,7 @@ from typing import ClassVar, Literal
 import numpy as np
 
 from groundstation.errors import ConfigError, GroundStationError
+from sim.process import parse_command, serve_process
 from sim.udp import Address, UdpLink, VehicleServer
 
 ARGUMENTS_SOURCE = "<arguments>"
@@ -1501,14 +1502,10 @@ def execute_command(server: CrazyflieSimServer, line: str) -> tuple[str, bool]:
     Returns:
         The answer line (without newline) and whether the process should quit.
     """
-    words = line.split()
-    if not words:
-        return "error empty command", False
-    name, args = words[0], words[1:]
-    if name not in _ARITY:
-        return f"error unknown command {name!r}", False
-    if len(args) != _ARITY[name]:
-        return f"error {name} takes {_ARITY[name]} argument(s), got {len(args)}", False
+    parsed = parse_command(line, _ARITY)
+    if isinstance(parsed, str):
+        return parsed, False
+    name, args = parsed
     if name == "quit":
         return "ok quit", True
     if name == "state":
@@ -1533,7 +1530,7 @@ def execute_command(server: CrazyflieSimServer, line: str) -> tuple[str, bool]:
         return f"error {name}: {e.reason}", False
     except SimCrazyflieError as e:
         return f"error {name}: {e}", False
-    return "ok " + " ".join(words), False
+    return "ok " + " ".join([name, *args]), False
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1567,8 +1564,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from sim.process import serve_process
-
     return serve_process(
         server,
         functools.partial(execute_command, server),

@@ -73,7 +73,7 @@ from sim.mocap import (
     crazyflie_source,
     yaw_sample,
 )
-from sim.process import serve_process
+from sim.process import parse_command, serve_process
 
 ARGUMENTS_SOURCE = "<arguments>"
 DEFAULT_OBSTACLE_HEIGHT_M = 0.5
@@ -503,15 +503,12 @@ def execute_command(rig: ExperimentRig, line: str) -> tuple[str, bool]:
         The answer line (without newline) and whether the process should quit.
     """
     words = line.split()
-    if not words:
-        return "error empty command", False
-    name, args = words[0], words[1:]
-    if name in _CRAZYFLIE_COMMANDS:
+    if words and words[0] in _CRAZYFLIE_COMMANDS:
         return execute_crazyflie_command(rig.crazyflies, line)
-    if name not in _ARITY:
-        return f"error unknown command {name!r}", False
-    if len(args) != _ARITY[name]:
-        return f"error {name} takes {_ARITY[name]} argument(s), got {len(args)}", False
+    parsed = parse_command(line, _ARITY)
+    if isinstance(parsed, str):
+        return parsed, False
+    name, args = parsed
     if name == "quit":
         return "ok quit", True
     known = rig.body_names

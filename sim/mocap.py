@@ -50,6 +50,7 @@ import numpy as np
 
 from groundstation.errors import ConfigError, GroundStationError
 from sim.loop import SimLoop
+from sim.process import parse_command, serve_process
 
 if TYPE_CHECKING:
     from sim.crazyflie import CrazyflieSimServer
@@ -731,14 +732,10 @@ _ARITY = {
 
 def execute_command(server: SimMocapServer, line: str) -> tuple[str, bool]:
     """Run one stdin command (see :func:`main`); the answer line and whether to quit."""
-    words = line.split()
-    if not words:
-        return "error empty command", False
-    name, args = words[0], words[1:]
-    if name not in _ARITY:
-        return f"error unknown command {name!r}", False
-    if len(args) != _ARITY[name]:
-        return f"error {name} takes {_ARITY[name]} argument(s), got {len(args)}", False
+    parsed = parse_command(line, _ARITY)
+    if isinstance(parsed, str):
+        return parsed, False
+    name, args = parsed
     if name == "quit":
         return "ok quit", True
     try:
@@ -775,7 +772,7 @@ def execute_command(server: SimMocapServer, line: str) -> tuple[str, bool]:
         return f"error {name}: {e.reason}", False
     except SimMocapError as e:
         return f"error {name}: {e}", False
-    return "ok " + " ".join(words), False
+    return "ok " + " ".join([name, *args]), False
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -811,7 +808,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from sim.process import serve_process
 
     def banner() -> list[str]:
         host, port = server.address

@@ -13,7 +13,7 @@ from __future__ import annotations
 import signal
 import sys
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from types import FrameType
 from typing import Any, Protocol, TextIO
 
@@ -42,6 +42,24 @@ class Simulation(Protocol):
 
 Executor = Callable[[str], tuple[str, bool]]
 """Answers one command line: (the answer line, whether to quit)."""
+
+
+def parse_command(line: str, arity: Mapping[str, int]) -> tuple[str, list[str]] | str:
+    """A command line's name and arguments, checked against ``arity`` (name -> count).
+
+    Returns:
+        (name, arguments), or the answer line for an empty command, an unknown one or
+        one with the wrong number of arguments.
+    """
+    words = line.split()
+    if not words:
+        return "error empty command"
+    name, args = words[0], words[1:]
+    if name not in arity:
+        return f"error unknown command {name!r}"
+    if len(args) != arity[name]:
+        return f"error {name} takes {arity[name]} argument(s), got {len(args)}"
+    return name, args
 
 
 def serve_commands(execute: Executor, stdin: TextIO, stdout: TextIO, stop: threading.Event) -> None:
@@ -116,4 +134,4 @@ def serve_process(
             signal.signal(sig, handler)
 
 
-__all__ = ["Executor", "Simulation", "serve_commands", "serve_process"]
+__all__ = ["Executor", "Simulation", "parse_command", "serve_commands", "serve_process"]

@@ -42,7 +42,7 @@ from sim.mavlink_vehicle import (
     SimVehicleError,
     VehicleConfig,
 )
-from sim.process import serve_process
+from sim.process import parse_command, serve_process
 from sim.sitl_cli import DESCRIPTION, PX4_ALTITUDE_ERROR_M, add_arguments
 
 GRID_SPACING_M = 2.0
@@ -280,15 +280,11 @@ def execute_command(fleet: SimFleet, line: str) -> tuple[str, bool]:
     Returns:
         The answer line (without newline) and whether the process should quit.
     """
-    words = line.split()
-    if not words:
-        return "error empty command", False
-    name, args = words[0], words[1:]
-    if name not in _ARITY:
-        return f"error unknown command {name!r}", False
-    if len(args) != _ARITY[name]:
-        return f"error {name} takes {_ARITY[name]} argument(s), got {len(args)}", False
-    echo = " ".join(words)
+    parsed = parse_command(line, _ARITY)
+    if isinstance(parsed, str):
+        return parsed, False
+    name, args = parsed
+    echo = " ".join([name, *args])
     try:
         if name == "quit":
             return "ok quit", True
