@@ -137,8 +137,12 @@ class ThreadedDmpc:
         flock: Model, limits and radii.
         admm: ADMM settings.
         n_vehicles: Number of vehicles (worker i controls vehicle i).
-        clock: Station monotonic clock (must be ``time.monotonic`` with processes:
-            deadlines cross process boundaries).
+        clock: Station monotonic clock, on which every worker and the coordinator wait
+            for their deadlines: any callable waits in real time, a
+            :class:`~groundstation.runtime.transport.Clock` its own way (a
+            :class:`~groundstation.runtime.transport.SimulatedClock` in simulated time,
+            for tests). Must be ``time.monotonic`` with processes: deadlines cross
+            process boundaries.
         controllers: Builds the local controllers (tests inject faulty ones; threads
             only).
         processes: Processes that run workers, this one included.

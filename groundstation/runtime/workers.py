@@ -146,7 +146,9 @@ class ControllerWorker:
         transport: Where ADMM messages to the neighbours go.
         coordinator: The coordinator's inbox.
         max_iterations: ADMM iteration cap.
-        clock: Station monotonic clock.
+        clock: Station monotonic clock; the mailbox's, on which its deadlines are
+            waited for (a :class:`~groundstation.runtime.transport.SimulatedClock` in
+            tests).
     """
 
     def __init__(

@@ -1,5 +1,11 @@
 """Controller workers in threads: same answers as the single-threaded DMPC, and faults
-that stay with their own vehicle."""
+that stay with their own vehicle.
+
+The threads run in simulated time (:class:`SimulatedClock`): computing takes none, a
+deadline passes only when every thread waits for it, so what happens at a deadline does
+not depend on the machine's speed. Child processes need the real clock; their deadlines
+are long enough never to be reached.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +21,7 @@ from groundstation.control.graph import neighbour_sets
 from groundstation.control.problem import uncoordinated_obstacles
 from groundstation.control.types import FlockState
 from groundstation.runtime.threaded import ThreadedDmpc
+from groundstation.runtime.transport import SimulatedClock
 from sim.flock import step_flock
 from sim.scenario import load_builtin
 from tests.runtime.conftest import controllers_as
@@ -28,7 +35,9 @@ def paper():
 def _run_both(scenario, steps: int, processes: int = 1):
     n = scenario.initial_state.n
     ref = DmpcController(scenario.flock, scenario.admm, n)
-    threaded = ThreadedDmpc(scenario.flock, scenario.admm, n, processes=processes)
+    # The workers and the thread calling step wait on the simulated clock.
+    clock = SimulatedClock(n + 1) if processes == 1 else time.monotonic
+    threaded = ThreadedDmpc(scenario.flock, scenario.admm, n, clock=clock, processes=processes)
     local_stops = 0
     try:
         state = scenario.initial_state
@@ -41,7 +50,7 @@ def _run_both(scenario, steps: int, processes: int = 1):
                 {i: x[i] for i in range(n)},
                 reference,
                 scenario.obstacles,
-                deadline_s=time.monotonic() + 5.0,
+                deadline_s=clock() + 60.0,
             )
             assert not res.late and not res.errors
             u = np.vstack([res.inputs[i] for i in range(n)])
@@ -62,6 +71,8 @@ def _run_both(scenario, steps: int, processes: int = 1):
             reference = reference.at(scenario.flock.sample_time_s)
         if scenario.admm.stop == "local":
             assert local_stops > 0  # some step had vehicles stop before others
+        if isinstance(clock, SimulatedClock):
+            assert clock.jumps == 0  # no worker ever waited for a deadline
         return worst
     finally:
         threaded.close()
@@ -104,10 +115,11 @@ _one_raises = controllers_as(_Raising, [2])
 def test_a_worker_that_raises_is_reported_and_the_others_still_answer(paper, stop) -> None:
     n = paper.initial_state.n
     admm = dataclasses.replace(paper.admm, stop=stop)
-    threaded = ThreadedDmpc(paper.flock, admm, n, controllers=_one_raises)
+    clock = SimulatedClock(n + 1)
+    threaded = ThreadedDmpc(paper.flock, admm, n, clock=clock, controllers=_one_raises)
     try:
         x = paper.initial_state.stacked()
-        start = time.monotonic()
+        start = clock()
         res = threaded.step(
             {i: x[i] for i in range(n)}, paper.reference, paper.obstacles, deadline_s=start + 2.0
         )
@@ -117,21 +129,23 @@ def test_a_worker_that_raises_is_reported_and_the_others_still_answer(paper, sto
         assert all(
             np.linalg.norm(u) <= paper.flock.max_accel_mps2 + 1e-9 for u in res.inputs.values()
         )
-        assert time.monotonic() - start < 2.5
+        # Nobody waited for the worker that raised: no deadline was reached.
+        assert clock() == start and clock.jumps == 0
     finally:
         threaded.close()
 
 
 def test_vehicles_left_out_take_no_part(paper) -> None:
     n = paper.initial_state.n
-    threaded = ThreadedDmpc(paper.flock, paper.admm, n)
+    clock = SimulatedClock(n + 1)
+    threaded = ThreadedDmpc(paper.flock, paper.admm, n, clock=clock)
     try:
         x = paper.initial_state.stacked()
         res = threaded.step(
             {i: x[i] for i in range(n) if i != 4},
             paper.reference,
             paper.obstacles,
-            deadline_s=time.monotonic() + 5.0,
+            deadline_s=clock() + 60.0,
         )
         assert set(res.inputs) == set(range(n)) - {4}
         assert not res.late
@@ -140,8 +154,13 @@ def test_vehicles_left_out_take_no_part(paper) -> None:
 
 
 class _Slow(LocalController):
+    """Every solve takes 20 ms of simulated time (the workers' solves overlap, as on as
+    many CPUs)."""
+
+    clock: SimulatedClock
+
     def solve(self):  # type: ignore[override]
-        time.sleep(0.004)  # a slow solver (releases the GIL like a C solver would)
+        type(self).clock.sleep(0.02)
         return super().solve()
 
 
@@ -151,30 +170,35 @@ _slow = controllers_as(_Slow)
 def test_near_the_deadline_admm_stops_early_and_every_vehicle_still_gets_its_input(paper) -> None:
     n = paper.initial_state.n
     admm = dataclasses.replace(paper.admm, epsilon=1e-9, max_iterations=50)  # never converges
-    threaded = ThreadedDmpc(paper.flock, admm, n, controllers=_slow)
+    clock = _Slow.clock = SimulatedClock(n + 1)
+    threaded = ThreadedDmpc(paper.flock, admm, n, clock=clock, controllers=_slow)
     try:
         x = paper.initial_state.stacked()
-        threaded.step(
+        warm = threaded.step(
             {i: x[i] for i in range(n)},
             paper.reference,
             paper.obstacles,
-            deadline_s=time.monotonic() + 5.0,
-        )  # warm up the workspaces
-        start = time.monotonic()
+            deadline_s=clock() + 60.0,
+        )
+        assert warm.iterations == 50  # time enough for all 50 (1 s)
+        start = clock()
         res = threaded.step(
             {i: x[i] for i in range(n)}, paper.reference, paper.obstacles, deadline_s=start + 0.25
         )
+        # 50 iterations would take 1 s: it stopped after some, in time for every result.
         assert set(res.inputs) == set(range(n)) and not res.late
-        assert 1 <= res.iterations < 50
-        assert time.monotonic() - start <= 0.25 + 0.05
+        assert 1 < res.iterations < 50
+        assert clock() <= start + 0.25
     finally:
         threaded.close()
 
 
 class _StallsOnce(LocalController):
-    """Its second step's solve takes 0.35 s (three and a half control periods)."""
+    """Its second step's solve takes 0.35 s of simulated time (three and a half control
+    periods)."""
 
     steps = 0
+    clock: SimulatedClock
 
     def begin_step(self, *args, **kwargs):  # type: ignore[no-untyped-def]
         type(self).steps += 1
@@ -182,7 +206,7 @@ class _StallsOnce(LocalController):
 
     def solve(self):  # type: ignore[override]
         if type(self).steps == 2:
-            time.sleep(0.35)
+            type(self).clock.sleep(0.35)
             type(self).steps += 100  # once
         return super().solve()
 
@@ -193,23 +217,23 @@ _third_stalls_once = controllers_as(_StallsOnce, [2])
 def test_a_worker_that_fell_behind_skips_the_steps_that_are_over(paper) -> None:
     n = paper.initial_state.n
     _StallsOnce.steps = 0
-    threaded = ThreadedDmpc(paper.flock, paper.admm, n, controllers=_third_stalls_once)
+    clock = _StallsOnce.clock = SimulatedClock(n + 1)
+    threaded = ThreadedDmpc(paper.flock, paper.admm, n, clock=clock, controllers=_third_stalls_once)
     try:
         x = paper.initial_state.stacked()
         states = {i: x[i] for i in range(n)}
         late = []
         for _ in range(5):  # 0.1 s steps, as the station runs them; the stall is in the 2nd
-            res = threaded.step(
-                states, paper.reference, paper.obstacles, deadline_s=time.monotonic() + 0.1
-            )
-            late.append(2 in res.late)
-        assert late[1]  # the stalled step
-        # When it woke, the steps whose deadline had passed were skipped, not computed:
-        assert threaded.skipped[2] >= 2 and sum(threaded.skipped.values()) == threaded.skipped[2]
-        res = threaded.step(
-            states, paper.reference, paper.obstacles, deadline_s=time.monotonic() + 2.0
-        )
+            res = threaded.step(states, paper.reference, paper.obstacles, deadline_s=clock() + 0.1)
+            late.append(res.late)
+        # Stalled from t = 0 (step 1) to 0.35: late in steps 1-3, with nobody else; in
+        # step 4 (deadline 0.4) it answers.
+        assert late == [(), (2,), (2,), (2,), ()]
+        # When it woke, steps 2 and 3 (deadlines 0.2 and 0.3) were over: skipped, not
+        # computed; nobody else skipped anything.
+        assert threaded.skipped == {i: 2 if i == 2 else 0 for i in range(n)}
+        res = threaded.step(states, paper.reference, paper.obstacles, deadline_s=clock() + 2.0)
         assert not res.late and set(res.inputs) == set(range(n))  # caught up at once
-        assert _StallsOnce.steps - 100 == 6 - threaded.skipped[2]
+        assert _StallsOnce.steps - 100 == 4  # steps 0, 1, 4 and 5
     finally:
         threaded.close()
