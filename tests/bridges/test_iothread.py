@@ -27,17 +27,7 @@ from bridges.iothread import (
     StreamSetpoint,
     next_on_grid,
 )
-
-
-class ManualClock:
-    """A station clock that moves only when the test moves it (s)."""
-
-    def __init__(self, start_s: float = 1000.0) -> None:
-        self.now_s = start_s
-
-    def __call__(self) -> float:
-        return self.now_s
-
+from tests.bridges.clock import ManualClock
 
 # ---- the pure pieces ------------------------------------------------------------------
 
@@ -193,7 +183,7 @@ def test_wait_for_ends_at_its_deadline_on_the_station_clock(
 ) -> None:
     link.post(StreamSetpoint(Setpoint.hover()))
     assert link.wait_for(lambda s: s.streaming, math.inf)
-    clock.now_s += 10.0
+    clock.advance(10.0)
     assert not link.wait_for(lambda s: not s.streaming, clock() - 1.0)  # already past
     link.post(StopStream())
     assert link.wait_for(lambda s: not s.streaming and s.time_s >= 1010.0, math.inf)
@@ -229,7 +219,7 @@ def test_a_thread_that_dies_fails_its_requests_with_the_cause(clock: ManualClock
         held = Hold(deadline_s=math.inf)
         link.post(held)
         assert link.wait_for(lambda s: held.result.running(), math.inf)
-        clock.now_s += 1.0
+        clock.advance(1.0)
         with pytest.raises(BridgeError, match="I/O thread failed: RuntimeError"):
             held.result.result(timeout=5.0)
         assert isinstance(link.fatal_error, RuntimeError)

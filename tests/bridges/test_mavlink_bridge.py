@@ -4,6 +4,11 @@ The fake vehicle is a UDP server built from pymavlink's v20 dialect: it answers 
 peer, sends heartbeats, acknowledges commands as each test tells it to, and records every
 message (with its raw datagram) so that tests can check the exact bytes on the wire.
 Every wait polls a condition with a deadline; nothing sleeps to wait for something.
+
+What the link does at a given time (resends, deadlines, the setpoint and heartbeat
+schedules, when the link counts as lost) is tested on a :class:`ManualClock` that the test
+moves: the link's decisions are on the station clock, so they do not depend on how fast
+the machine runs the test, and no test asserts how long something took.
 """
 
 from __future__ import annotations
@@ -19,9 +24,10 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -40,12 +46,14 @@ from bridges.base import (
 from bridges.mavlink import MavlinkBridge
 from bridges.mavlink.modes import px4_custom_mode
 from groundstation.geodesy import DEFAULT_WORLD_ORIGIN, GeodeticPoint
+from tests.bridges.clock import ManualClock
 
 GUIDED, LAND, BRAKE, STABILIZE = 4, 9, 17, 0
 MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4 = 3, 12
 MAV_TYPE_QUADROTOR = 2
 ACCEPTED, DENIED = 0, 2
 ARMED_FLAG = 128
+_T = TypeVar("_T")
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str = "") -> None:
@@ -101,6 +109,8 @@ class FakeVehicle:
         self.peer: tuple[str, int] | None = None
         self.received: list[tuple[float, Any, bytes]] = []
         self.bad = 0
+        self.sent = 0  # messages sent to the bridge
+        self.loops = 0  # passes of its loop (a pass after a change has seen the change)
         self.custom_mode = STABILIZE
         self.armed = False
         self.heartbeats_on = True
@@ -129,6 +139,7 @@ class FakeVehicle:
             self.tx.srcSystem = saved
             self.tx.seq = (self.tx.seq + 1) % 256
             self.sock.sendto(buf, self.peer)
+            self.sent += 1
 
     def send_raw(self, data: bytes) -> None:
         with self.lock:
@@ -152,6 +163,7 @@ class FakeVehicle:
     def _run(self) -> None:
         last_heartbeat = -math.inf
         while not self._stop.is_set():
+            self.loops += 1
             now = time.monotonic()
             if self.heartbeats_on and now - last_heartbeat >= self.heartbeat_period_s:
                 self.heartbeat()
@@ -218,6 +230,14 @@ class FakeVehicle:
     def commands(self, command: int) -> list[Any]:
         return [m for _, m, _ in self.messages("COMMAND_LONG") if m.command == command]
 
+    def quiet(self) -> int:
+        """Stop the regular heartbeats and answer no command; the messages sent so far."""
+        self.heartbeats_on = False
+        self.scripted_acks[512] = [None] * 10_000  # the link's own REQUEST_MESSAGEs
+        loops = self.loops
+        wait_until(lambda: self.loops >= loops + 2, 2.0, "the fake to see it")
+        return self.sent
+
     def close(self) -> None:
         self._stop.set()
         self._thread.join(2.0)
@@ -250,6 +270,32 @@ def bridge(vehicle: FakeVehicle) -> Iterator[MavlinkBridge]:
     b.connect(3.0)
     yield b
     b.close()
+
+
+def caught_up(bridge: MavlinkBridge, clock: ManualClock) -> None:
+    """Wait until the link has run a cycle (its sends and deadlines) at ``clock``'s time."""
+    now = clock()
+    wait_until(lambda: bridge.stats().time_s >= now, 2.0, f"a cycle of the link at {now}")
+
+
+def drive(
+    bridge: MavlinkBridge,
+    clock: ManualClock,
+    call: Callable[[], _T],
+    *,
+    step_s: float = 1 / 32,
+    limit_s: float = 60.0,
+) -> _T:
+    """``call()`` on another thread while the station clock moves on by ``step_s`` each
+    time the link has run at the last step: simulated time, as fast as the link goes."""
+    with ThreadPoolExecutor(1) as pool:
+        running = pool.submit(call)
+        end = clock() + limit_s
+        while not running.done():
+            assert clock() < end, f"not done within {limit_s} s of station time"
+            caught_up(bridge, clock)
+            clock.advance(step_s)
+        return running.result()
 
 
 def wait_stream_stopped(vehicle: FakeVehicle, bridge: MavlinkBridge) -> int:
@@ -299,12 +345,18 @@ def test_connect_sends_a_gcs_heartbeat_in_mavlink2_and_requests_streams(
 
 def test_connect_without_a_vehicle_raises_link_lost_and_can_be_retried() -> None:
     silent = FakeVehicle(heartbeat_hz=0)
+    clock = ManualClock()
     try:
-        b = make_bridge(silent)
-        t0 = time.monotonic()
-        with pytest.raises(LinkLost):
-            b.connect(0.3)
-        assert time.monotonic() - t0 < 1.0
+        b = make_bridge(silent, clock=clock)
+        with ThreadPoolExecutor(1) as pool:
+            attempt = pool.submit(b.connect, 30.0)
+            wait_until(lambda: b.stats().heartbeats_sent > 0, 2.0, "the link to run")
+            clock.advance(29.5)
+            caught_up(b, clock)
+            assert not attempt.done()  # waits while the station clock says it may
+            clock.advance(0.5)  # its deadline: it gives up
+            with pytest.raises(LinkLost, match="within 30 s"):
+                attempt.result(timeout=5.0)
         assert not b.telemetry().link_ok
         silent.heartbeats_on = True
         silent.heartbeat_period_s = 0.05
@@ -370,33 +422,33 @@ def test_constructor_refuses_bad_arguments(bad: dict[str, Any]) -> None:
 # ---- heartbeat and setpoint streaming -------------------------------------------------
 
 
-def test_heartbeat_at_1hz_and_setpoints_at_their_rate_with_small_gaps(
-    vehicle: FakeVehicle, bridge: MavlinkBridge
+def test_heartbeat_at_1hz_and_setpoints_at_their_rate_on_a_steady_grid(
+    vehicle: FakeVehicle,
 ) -> None:
-    bridge.send_setpoint(velocity(1.0, 0.0, 0.0))
-    wait_until(lambda: len(vehicle.messages("HEARTBEAT")) >= 3, 3.0, "three GCS heartbeats")
-    bridge.stop_setpoints()
-    beat_times = [t for t, _, _ in vehicle.messages("HEARTBEAT")]
-    periods = np.diff(beat_times)
-    assert np.all(np.abs(periods - 1.0) < 0.1), periods
-
-    wait_stream_stopped(vehicle, bridge)
-    times = np.array([t for t, _, _ in vehicle.messages("SET_POSITION_TARGET_LOCAL_NED")])
-    span = times[-1] - times[0]
-    rate = (len(times) - 1) / span
-    assert 18.0 < rate < 22.0, rate
-    gaps = np.diff(times)
-    assert np.median(gaps) == pytest.approx(0.05, abs=0.01)
-    telemetry = bridge.telemetry()
-    assert 0.045 < telemetry.max_setpoint_gap_s < 0.1
-    assert telemetry.max_setpoint_gap_s >= gaps.max() - 0.02  # measured where they leave
-
-    # Stopped: nothing more goes out (the stream would show within two periods).
-    count = len(times)
-    deadline = time.monotonic() + 0.2
-    while time.monotonic() < deadline:
-        assert len(vehicle.messages("SET_POSITION_TARGET_LOCAL_NED")) == count
-        time.sleep(0.01)
+    clock = ManualClock()
+    b = make_bridge(vehicle, clock=clock, setpoint_rate_hz=16.0)
+    try:
+        b.connect(3.0)
+        beats = b.stats().heartbeats_sent  # the first went out at once
+        b.send_setpoint(velocity(1.0, 0.0, 0.0))
+        wait_until(lambda: b.telemetry().setpoints_sent == 1, 2.0, "the first setpoint at once")
+        seen, expected = [], []
+        for k in range(1, 65):  # 2 s of station time in half setpoint periods
+            clock.advance(1 / 32)
+            caught_up(b, clock)
+            seen.append((b.telemetry().setpoints_sent, b.stats().heartbeats_sent - beats))
+            expected.append((1 + k // 2, k // 32))  # one each 1/16 s, a heartbeat each 1 s
+        assert seen == expected
+        assert b.telemetry().max_setpoint_gap_s == 1 / 16
+        b.stop_setpoints()
+        sent = wait_stream_stopped(vehicle, b)
+        clock.advance(1.0)  # stopped: nothing more goes out, heartbeats do
+        caught_up(b, clock)
+        assert b.telemetry().setpoints_sent == sent == 33
+        assert b.stats().heartbeats_sent - beats == 3
+        assert len(vehicle.messages("SET_POSITION_TARGET_LOCAL_NED")) == sent
+    finally:
+        b.close()
 
 
 @pytest.mark.parametrize(
@@ -506,27 +558,64 @@ def test_unacknowledged_command_is_resent_with_confirmation_incremented(
     wait_until(lambda: bridge.telemetry().armed, 1.0, "armed in telemetry")
 
 
-def test_never_acknowledged_command_times_out_after_every_retry(
-    vehicle: FakeVehicle, bridge: MavlinkBridge
+def sends_at(
+    bridge: MavlinkBridge, clock: ManualClock, steps: list[float], first: int
+) -> list[int]:
+    """COMMAND_LONGs the link has sent since ``first``, after each step of the clock."""
+    out = []
+    for step in steps:
+        clock.advance(step)
+        caught_up(bridge, clock)
+        out.append(bridge.stats().commands_sent - first)
+    return out
+
+
+def test_never_acknowledged_command_is_resent_each_timeout_and_fails_after_the_retries(
+    vehicle: FakeVehicle,
 ) -> None:
-    vehicle.scripted_acks[22] = [None] * 10
-    t0 = time.monotonic()
-    with pytest.raises(CommandTimeout):
-        bridge.takeoff(2.0, timeout_s=5.0)
-    elapsed = time.monotonic() - t0
-    sends = vehicle.commands(22)
-    assert [m.confirmation for m in sends] == [0, 1, 2, 3]  # 1 + command_retries
-    assert 0.35 < elapsed < 1.0  # 4 × command_timeout_s, not the caller's 5 s
-    assert sends[0].param7 == 2.0
+    clock = ManualClock()
+    b = make_bridge(vehicle, clock=clock, command_timeout_s=0.125)
+    try:
+        b.connect(3.0)
+        vehicle.scripted_acks[22] = [None] * 10
+        first = b.stats().commands_sent
+        with ThreadPoolExecutor(1) as pool:
+            takeoff = pool.submit(b.takeoff, 2.0, 30.0)
+            wait_until(lambda: b.stats().commands_sent == first + 1, 2.0, "the first send")
+            # A resend each command_timeout_s without an ACK, none in between; after the
+            # last retry's timeout it fails, long before the caller's 30 s.
+            half = 0.0625
+            assert sends_at(b, clock, [half] * 7, first) == [1, 2, 2, 3, 3, 4, 4]
+            assert not takeoff.done()
+            clock.advance(half)
+            with pytest.raises(CommandTimeout, match="no COMMAND_ACK after 4 sends"):
+                takeoff.result(timeout=5.0)
+        sends = vehicle.commands(22)
+        assert [m.confirmation for m in sends] == [0, 1, 2, 3]  # 1 + command_retries
+        assert b.stats().commands_retried == 3
+        assert sends[0].param7 == 2.0
+    finally:
+        b.close()
 
 
-def test_command_deadline_cuts_retries_short(vehicle: FakeVehicle, bridge: MavlinkBridge) -> None:
-    vehicle.scripted_acks[22] = [None] * 10
-    t0 = time.monotonic()
-    with pytest.raises(CommandTimeout):
-        bridge.takeoff(2.0, timeout_s=0.15)
-    assert time.monotonic() - t0 < 0.5
-    assert len(vehicle.commands(22)) == 2
+def test_command_deadline_cuts_retries_short(vehicle: FakeVehicle) -> None:
+    clock = ManualClock()
+    b = make_bridge(vehicle, clock=clock, command_timeout_s=0.125)
+    try:
+        b.connect(3.0)
+        vehicle.scripted_acks[22] = [None] * 10
+        first = b.stats().commands_sent
+        with ThreadPoolExecutor(1) as pool:
+            takeoff = pool.submit(b.takeoff, 2.0, 0.1875)
+            wait_until(lambda: b.stats().commands_sent == first + 1, 2.0, "the first send")
+            assert sends_at(b, clock, [0.125], first) == [2]
+            clock.advance(0.0625)  # the caller's deadline, before the third send
+            with pytest.raises(CommandTimeout, match=r"no COMMAND_ACK after 2 send\(s\)"):
+                takeoff.result(timeout=5.0)
+        assert b.stats().commands_sent - first == 2
+        assert len(vehicle.commands(22)) == 2
+    finally:
+        b.close()
 
 
 def test_refused_command_raises_command_rejected(
@@ -549,17 +638,29 @@ def test_kill_is_a_forced_disarm(vehicle: FakeVehicle, bridge: MavlinkBridge) ->
     wait_stream_stopped(vehicle, bridge)
 
 
-def test_set_mode_waits_for_the_heartbeat_to_show_it(
-    vehicle: FakeVehicle, bridge: MavlinkBridge
-) -> None:
-    t0 = time.monotonic()
-    bridge.set_mode(FlightMode.GUIDED, 2.0)
-    elapsed = time.monotonic() - t0
-    assert elapsed >= 0.2  # mode_settle_s
-    command = vehicle.commands(176)[-1]
-    assert (command.param1, command.param2) == (1.0, 4.0)
-    telemetry = bridge.telemetry()
-    assert (telemetry.mode, telemetry.mode_name) == (FlightMode.GUIDED, "GUIDED")
+def test_set_mode_waits_for_the_heartbeat_to_show_it(vehicle: FakeVehicle) -> None:
+    clock = ManualClock()
+    b = make_bridge(vehicle, clock=clock, mode_settle_s=0.25)
+    try:
+        b.connect(3.0)
+        with ThreadPoolExecutor(1) as pool:
+            switch = pool.submit(b.set_mode, FlightMode.GUIDED, 30.0)
+            wait_until(lambda: b.telemetry().mode is FlightMode.GUIDED, 2.0, "GUIDED shown")
+            for _ in range(2):
+                # Heartbeats show GUIDED, but none yet mode_settle_s after the ACK.
+                beats = b.stats().heartbeats_received
+                wait_until(
+                    lambda beats=beats: b.stats().heartbeats_received >= beats + 2, 2.0, "beats"
+                )
+                assert not switch.done()
+                clock.advance(0.125)
+            switch.result(timeout=5.0)  # the next heartbeat, 0.25 s after the ACK
+        command = vehicle.commands(176)[-1]
+        assert (command.param1, command.param2) == (1.0, 4.0)
+        telemetry = b.telemetry()
+        assert (telemetry.mode, telemetry.mode_name) == (FlightMode.GUIDED, "GUIDED")
+    finally:
+        b.close()
 
 
 @pytest.mark.parametrize(
@@ -593,23 +694,23 @@ def test_land_stops_the_stream(vehicle: FakeVehicle, bridge: MavlinkBridge) -> N
 def test_px4_offboard_streams_setpoints_first_and_reads_px4_modes() -> None:
     fake = FakeVehicle(autopilot=MAV_AUTOPILOT_PX4)
     fake.custom_mode = px4_custom_mode(3)  # POSCTL
+    clock = ManualClock()
     try:
-        b = make_bridge(fake, autopilot="px4")
+        b = make_bridge(fake, autopilot="px4", clock=clock, setpoint_rate_hz=16.0)
         b.connect(3.0)
         assert b.telemetry().mode_name == "POSCTL"
-        b.set_mode(FlightMode.GUIDED, 4.0)
+        drive(b, clock, lambda: b.set_mode(FlightMode.GUIDED, 30.0))
         command = fake.commands(176)[-1]
         assert (command.param1, command.param2, command.param3) == (1.0, 6.0, 0.0)
-        command_time = next(
-            t for t, m, _ in reversed(fake.messages("COMMAND_LONG")) if m.command == 176
-        )
-        before = [
-            t for t, _, _ in fake.messages("SET_POSITION_TARGET_LOCAL_NED") if t < command_time
-        ]
-        assert command_time - before[0] >= 0.95  # about a second of setpoints first
-        assert len(before) / (command_time - before[0]) > 2.0  # at more than 2 Hz
+        with fake.lock:
+            wire = [m for _, m, _ in fake.received]
+        first_mode = next(i for i, m in enumerate(wire) if getattr(m, "command", None) == 176)
+        before = [m for m in wire[:first_mode] if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        # A second of station time at 16 Hz first (the stream's first setpoint at 0 s, the
+        # last at 1 s): PX4 takes OFFBOARD only after more than 2 Hz for about a second.
+        assert len(before) >= 17
         assert (b.telemetry().mode, b.telemetry().mode_name) == (FlightMode.GUIDED, "OFFBOARD")
-        b.set_mode(FlightMode.HOLD, 2.0)
+        drive(b, clock, lambda: b.set_mode(FlightMode.HOLD, 30.0))
         hold = fake.commands(176)[-1]
         assert (hold.param2, hold.param3) == (4.0, 3.0)
         assert b.telemetry().mode_name == "AUTO.LOITER"
@@ -619,7 +720,7 @@ def test_px4_offboard_streams_setpoints_first_and_reads_px4_modes() -> None:
             b.takeoff(2.0, 1.0)  # PX4 wants AMSL: unknown until GLOBAL_POSITION_INT
         fake.send(fake.tx.global_position_int_encode(0, 0, 0, 490_500, -500, 0, 0, 0, 0))
         wait_until(lambda: b.stats().home_altitude_amsl_m is not None, 1.0, "origin altitude")
-        b.takeoff(2.0, 1.0)
+        drive(b, clock, lambda: b.takeoff(2.0, 30.0))
         takeoff = fake.commands(22)[-1]
         assert takeoff.param7 == pytest.approx(491.0 + 2.0)
         assert math.isnan(takeoff.param5) and math.isnan(takeoff.param6)
@@ -704,14 +805,27 @@ def test_status_messages(vehicle: FakeVehicle, bridge: MavlinkBridge) -> None:
     wait_until(lambda: bridge.telemetry().armed, 1.0, "armed from base_mode")
 
 
-def test_link_ok_follows_the_vehicle(vehicle: FakeVehicle, bridge: MavlinkBridge) -> None:
-    assert bridge.telemetry().link_ok
-    vehicle.heartbeats_on = False
-    t0 = time.monotonic()
-    wait_until(lambda: not bridge.telemetry().link_ok, 2.0, "link_ok to drop")
-    assert time.monotonic() - t0 < 0.5 + 0.15  # link_timeout_s
-    vehicle.heartbeats_on = True
-    wait_until(lambda: bridge.telemetry().link_ok, 1.0, "link_ok back")
+def test_link_ok_follows_the_vehicle(vehicle: FakeVehicle) -> None:
+    clock = ManualClock()
+    b = make_bridge(vehicle, clock=clock)  # link_timeout_s 0.5
+    try:
+        b.connect(3.0)
+        assert b.telemetry().link_ok
+        sent = vehicle.quiet()
+        wait_until(lambda: b.stats().messages_received == sent, 2.0, "the last message")
+        last = b.telemetry().last_heartbeat_s
+        assert last == clock()  # any message is a sign of life, stamped on the station clock
+        clock.advance(0.5 - 1 / 64)
+        assert b.telemetry().link_ok
+        clock.advance(1 / 64)  # link_timeout_s of silence: lost
+        assert not b.telemetry().link_ok
+        clock.advance(10.0)
+        caught_up(b, clock)
+        assert not b.telemetry().link_ok and b.stats().messages_received == sent
+        vehicle.heartbeats_on = True
+        wait_until(lambda: b.telemetry().link_ok, 2.0, "link_ok back")
+    finally:
+        b.close()
 
 
 def test_wait_ready_needs_estimator_and_fresh_pose(
@@ -827,20 +941,21 @@ def test_an_unsigned_bridge_cannot_command_a_signing_vehicle() -> None:
 
 def test_heartbeat_sent_before_the_ack_confirms_at_once() -> None:
     # Like ArduPilot and the sim: a change is shown in a heartbeat sent right away (here
-    # even before the ACK); the regular heartbeat is only 1 Hz.
+    # even before the ACK). The regular heartbeats stop after connecting and the station
+    # clock stands still: only the heartbeat of the change itself can decide.
     fake = FakeVehicle(heartbeat_hz=1.0)
     fake.heartbeat_on_change = True
+    clock = ManualClock()
     try:
-        b = make_bridge(fake)
+        b = make_bridge(fake, clock=clock)
         b.connect(3.0)
-        t0 = time.monotonic()
+        fake.heartbeats_on = False
         b.arm(2.0)
-        assert time.monotonic() - t0 < 0.3  # not the next 1 Hz heartbeat
-        fake.revert_after_s = 0.1
-        t0 = time.monotonic()
+        assert b.telemetry().armed
+        fake.revert_after_s = 0.1  # the fake's own time: its revert sends a heartbeat
         with pytest.raises(CommandRejected, match="reverted"):
             b.set_mode(FlightMode.GUIDED, 3.0)
-        assert time.monotonic() - t0 < 0.5  # caught by the revert's own heartbeat
+        assert b.telemetry().mode_name == "STABILIZE"
         b.close()
     finally:
         fake.close()
@@ -997,14 +1112,14 @@ def faults_sim() -> Iterator[Sitl]:
 
 
 @pytest.mark.slow
-def test_sitl_link_cut_is_noticed_within_the_timeout(faults_sim: Sitl) -> None:
+def test_sitl_link_cut_is_noticed_and_the_link_comes_back(faults_sim: Sitl) -> None:
+    # When link_ok drops is the reader's rule on the station clock, checked exactly in
+    # test_link_ok_follows_the_vehicle; here: a real cut is noticed, and healed.
     with sitl_bridge(faults_sim, 1, link_timeout_s=1.0) as b:
         b.connect(5.0)
         assert b.telemetry().link_ok
         faults_sim.command("cut 1")
-        t0 = time.monotonic()
-        wait_until(lambda: not b.telemetry().link_ok, 2.0, "link_ok false")
-        assert time.monotonic() - t0 < 1.0 + 0.3
+        wait_until(lambda: not b.telemetry().link_ok, 10.0, "link_ok false")
         with pytest.raises(CommandTimeout):
             b.arm(0.5)
         faults_sim.command("restore 1")
