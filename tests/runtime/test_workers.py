@@ -154,13 +154,13 @@ def test_vehicles_left_out_take_no_part(paper) -> None:
 
 
 class _Slow(LocalController):
-    """Every solve takes 20 ms of simulated time (the workers' solves overlap, as on as
+    """Every solve takes 70 ms of simulated time (the workers' solves overlap, as on as
     many CPUs)."""
 
     clock: SimulatedClock
 
     def solve(self):  # type: ignore[override]
-        type(self).clock.sleep(0.02)
+        type(self).clock.sleep(0.07)
         return super().solve()
 
 
@@ -180,12 +180,13 @@ def test_near_the_deadline_admm_stops_early_and_every_vehicle_still_gets_its_inp
             paper.obstacles,
             deadline_s=clock() + 60.0,
         )
-        assert warm.iterations == 50  # time enough for all 50 (1 s)
+        assert warm.iterations == 50  # time enough for all 50 (3.5 s)
         start = clock()
         res = threaded.step(
             {i: x[i] for i in range(n)}, paper.reference, paper.obstacles, deadline_s=start + 0.25
         )
-        # 50 iterations would take 1 s: it stopped after some, in time for every result.
+        # Iterating on, the fourth iteration would end at 0.28 s, after the deadline: it
+        # stopped after some while every result could still come in time.
         assert set(res.inputs) == set(range(n)) and not res.late
         assert 1 < res.iterations < 50
         assert clock() <= start + 0.25
