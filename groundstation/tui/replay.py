@@ -28,13 +28,13 @@ from groundstation.control.guarantee import Guarantees
 from groundstation.control.types import FloatArray, Obstacle, frozen_array
 from groundstation.log.mcap_log import FlightLog, iter_channel_messages, read_flight_log
 from groundstation.runtime.gap import TOPIC_COST_GAP
-from groundstation.runtime.snapshot import StationSnapshot, VehicleSnapshot
-from groundstation.runtime.station import (
+from groundstation.runtime.records import (
     TOPIC_GUARANTEES,
     TOPIC_INTERLOCKS,
     TOPIC_MISSION,
     TOPIC_VEHICLES,
 )
+from groundstation.runtime.snapshot import StationSnapshot, VehicleSnapshot
 from groundstation.safety.monitors import Action, InterlockEvent
 
 SPEEDS: Final = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)

@@ -13,8 +13,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from groundstation.log.mcap_log import iter_channel_messages
+from groundstation.runtime.records import TOPIC_PREFLIGHT
 from groundstation.runtime.sitl import SitlProcess
-from groundstation.runtime.station import TOPIC_PREFLIGHT
 from tests.runtime.conftest import fly, make_mission, mission_data, sitl
 
 KEY = bytes([0x5A]) * 32

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from groundstation.runtime.station import MOCAP_POSE_GUARD_S, POSE_GUARD_S, next_cycle_start
+from groundstation.runtime.cycle import MOCAP_POSE_GUARD_S, POSE_GUARD_S, next_cycle_start
 
 T = 0.1
 

@@ -12,7 +12,8 @@ import pytest
 
 from groundstation.log.mcap_log import iter_channel_messages, read_flight_log
 from groundstation.runtime.gap import TOPIC_COST_GAP
-from groundstation.runtime.station import TOPIC_GUARANTEES, FlightSummary
+from groundstation.runtime.records import TOPIC_GUARANTEES
+from groundstation.runtime.station import FlightSummary
 from groundstation.tui.replay import ReplaySource
 from tests.runtime.conftest import fly, make_mission, mission_data, sitl
 
