@@ -1,17 +1,24 @@
 """Controller workers in child processes: a child that dies or never starts costs only
-its own vehicles."""
+its own vehicles.
+
+Processes need the real clock. The deadlines here are a minute, far beyond what a step
+takes, so that no outcome depends on the machine's speed; a test that a step does not
+wait for a dead child waits for the step's return for half its deadline.
+"""
 
 from __future__ import annotations
 
-import dataclasses
 import os
+import signal
 import threading
 import time
+from collections.abc import Mapping
 
 import numpy as np
 import pytest
 
 from groundstation.control.admm import LocalController
+from groundstation.control.types import FloatArray, Reference
 from groundstation.runtime.shards import controller_processes
 from groundstation.runtime.threaded import FlockStepResult, ThreadedDmpc
 from sim.scenario import load_builtin
@@ -23,16 +30,58 @@ def paper():
     return load_builtin("paper")
 
 
+DEADLINE_S = 60.0
+"""Every step's deadline, from its start (s)."""
+
+
 def _states(scenario):
     x = scenario.initial_state.stacked()
     return {i: x[i] for i in range(scenario.initial_state.n)}
+
+
+def _telling(reference: Reference, began: threading.Event) -> Reference:
+    """``reference``, setting ``began`` when a step reads it (once it has chosen the
+    vehicles that take part)."""
+
+    class Telling(Reference):
+        def stacked(self) -> FloatArray:
+            began.set()
+            return super().stacked()
+
+    return Telling(reference.position_m, reference.velocity_mps)
+
+
+def _step_returning(
+    dmpc: ThreadedDmpc,
+    states: Mapping[int, FloatArray],
+    reference: Reference,
+    obstacles,
+    began: threading.Event | None = None,
+) -> tuple[threading.Thread, list[FlockStepResult]]:
+    """A step in its own thread, with DEADLINE_S; its result lands in the list."""
+    got: list[FlockStepResult] = []
+    runner = threading.Thread(
+        target=lambda: got.append(
+            dmpc.step(
+                states,
+                reference if began is None else _telling(reference, began),
+                obstacles,
+                time.monotonic() + DEADLINE_S,
+            )
+        ),
+        daemon=True,
+    )
+    runner.start()
+    return runner, got
 
 
 def test_the_workers_are_spread_over_the_processes(paper) -> None:
     n = paper.initial_state.n
     dmpc = ThreadedDmpc(paper.flock, paper.admm, n, processes=2)
     try:
-        res = dmpc.step(_states(paper), paper.reference, paper.obstacles, time.monotonic() + 10.0)
+        res = dmpc.step(
+            _states(paper), paper.reference, paper.obstacles, time.monotonic() + DEADLINE_S
+        )
         assert set(res.inputs) == set(range(n)) and not res.errors
         pids = dmpc.process_ids
         assert set(pids) == set(range(1, n, 2))  # vehicle i in process i mod 2
@@ -44,28 +93,22 @@ def test_the_workers_are_spread_over_the_processes(paper) -> None:
 
 def test_a_controller_process_that_dies_mid_step_fails_its_vehicles_only(paper) -> None:
     n = paper.initial_state.n
-    # Never converges: the step iterates until the deadline is near, so the kill below
-    # lands in the middle of it.
-    admm = dataclasses.replace(paper.admm, epsilon=1e-12, max_iterations=10_000)
-    dmpc = ThreadedDmpc(paper.flock, admm, n, processes=2)
+    dmpc = ThreadedDmpc(paper.flock, paper.admm, n, processes=2)
     try:
         states = _states(paper)
-        warm = dmpc.step(states, paper.reference, paper.obstacles, time.monotonic() + 10.0)
+        warm = dmpc.step(states, paper.reference, paper.obstacles, time.monotonic() + DEADLINE_S)
         assert not warm.errors and not warm.late
         child = set(dmpc.process_ids)
-        got: list[FlockStepResult] = []
-        start = time.monotonic()
-        deadline = start + 2.0
-        runner = threading.Thread(
-            target=lambda: got.append(dmpc.step(states, paper.reference, paper.obstacles, deadline))
-        )
-        runner.start()
-        time.sleep(0.3)
+        # Stopped, the child is alive but answers nothing: the step waits for its
+        # vehicles until it dies, which it does once the step has begun.
+        os.kill(dmpc.process_ids[min(child)], signal.SIGSTOP)
+        began = threading.Event()
+        runner, got = _step_returning(dmpc, states, paper.reference, paper.obstacles, began)
+        assert began.wait(DEADLINE_S)
         dmpc.kill_process_of(min(child))
-        runner.join(5.0)
-        assert got, "the step did not return"
+        runner.join(DEADLINE_S / 2)
+        assert got, "the step waited for the dead child's vehicles"
         res = got[0]
-        assert time.monotonic() - start < 2.0 + 0.2
         assert set(res.errors) == child
         assert all("controller process" in e for e in res.errors.values())
         ours = set(range(n)) - child
@@ -74,10 +117,11 @@ def test_a_controller_process_that_dies_mid_step_fails_its_vehicles_only(paper) 
             np.linalg.norm(u) <= paper.flock.max_accel_mps2 + 1e-9 for u in res.inputs.values()
         )
         # Later steps fail those vehicles at once and nobody waits for them.
-        t0 = time.monotonic()
-        later = dmpc.step(states, paper.reference, paper.obstacles, time.monotonic() + 0.5)
+        runner, got = _step_returning(dmpc, states, paper.reference, paper.obstacles)
+        runner.join(DEADLINE_S / 2)
+        assert got, "a later step waited for the dead child's vehicles"
+        later = got[0]
         assert set(later.errors) == child and set(later.inputs) == ours and not later.late
-        assert time.monotonic() - t0 < 0.5
     finally:
         dmpc.close()
 
@@ -86,7 +130,9 @@ def test_a_controller_process_that_does_not_start_in_time_is_replaced_by_threads
     n = paper.initial_state.n
     dmpc = ThreadedDmpc(paper.flock, paper.admm, n, processes=2, start_timeout_s=0.0)
     try:
-        res = dmpc.step(_states(paper), paper.reference, paper.obstacles, time.monotonic() + 10.0)
+        res = dmpc.step(
+            _states(paper), paper.reference, paper.obstacles, time.monotonic() + DEADLINE_S
+        )
         assert dmpc.fallback_reason is not None and "no answer" in dmpc.fallback_reason
         assert set(res.inputs) == set(range(n)) and not res.errors and not res.late
         assert dmpc.process_ids == {}
