@@ -431,7 +431,8 @@ def test_a_log_whose_writer_died_is_read_up_to_its_last_flush(tmp_path: Path) ->
         f"""
         import os, time
         from groundstation.control.factory import make_controller
-        from groundstation.log.mcap_log import run_metadata
+        from groundstation.errors import LogFormatError
+        from groundstation.log.mcap_log import read_flight_log, run_metadata
         from groundstation.runtime.logsink import LogSink
         from sim.runner import run_scenario
         from sim.scenario import load_builtin
@@ -441,10 +442,17 @@ def test_a_log_whose_writer_died_is_read_up_to_its_last_flush(tmp_path: Path) ->
                           n=sc.initial_state.n)
         sink = LogSink({str(path)!r}, md, flush_interval_s=0.2)
         run_scenario(sc, ctl, steps=40, on_step=sink.step)
-        deadline = time.monotonic() + 10
-        while sink.records < 40 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.5)  # more than one flush interval
+
+        def on_disk():
+            try:
+                return read_flight_log({str(path)!r}).k.size
+            except LogFormatError:  # no complete chunk yet
+                return 0
+
+        # Until the sink, never closed, has flushed every step by itself (bounded).
+        deadline = time.monotonic() + 60
+        while on_disk() < 40 and time.monotonic() < deadline:
+            time.sleep(0.05)  # polling the file with a deadline
         os._exit(9)  # die without finishing the file
         """
     )
