@@ -14,9 +14,10 @@ from groundstation.tui.app import DashboardApp
 
 
 async def until(
-    pilot: Pilot[None], condition: Callable[[], bool], *, timeout_s: float = 5.0
+    pilot: Pilot[None], condition: Callable[[], bool], *, timeout_s: float = 30.0
 ) -> None:
-    """Let the app process messages until ``condition()`` holds (bounded, no sleep)."""
+    """Let the app process messages until ``condition()`` holds (bounded, no sleep;
+    the bound only ends a test that would otherwise hang, on any machine's speed)."""
     deadline = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > deadline:
