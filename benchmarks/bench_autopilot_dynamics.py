@@ -26,7 +26,8 @@ response with dead time (K, τ, θ) and a second-order one (ω, ζ, θ), and rep
 ``docs/figures/autopilot-velocity-response.png``. ``sim-ardupilot`` / ``sim-px4`` fly the
 same experiment against the project's simulated vehicle (``python -m sim.sitl``), to
 compare its fitted response with the real stack's. ``--param GUID_OPTIONS=16`` (and the
-like) runs ArduCopter with other parameters (``--out``/``--figure`` name the files).
+like) runs the real autopilot with other parameters, ArduCopter's or PX4's (``--out``/``--figure``
+name the files).
 """
 
 from __future__ import annotations
@@ -478,7 +479,9 @@ def experiment(
     ``sim-px4`` (the project's simulated vehicle with that personality)."""
     personality = autopilot.removeprefix("sim-")
     mission = _mission(personality)
-    params = parameters if personality == "ardupilot" else None
+    # the parameters are the named stack's own (ArduCopter's or PX4's); the simulated
+    # vehicles model ArduCopter's only
+    params = parameters if not autopilot.startswith("sim-") or personality == "ardupilot" else None
     vehicle: contextlib.AbstractContextManager[Any]
     if autopilot.startswith("sim-"):
         vehicle = _simulated(personality, params or {})
@@ -601,7 +604,7 @@ def main() -> None:
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="an ArduCopter parameter for the run (e.g. GUID_OPTIONS=16)",
+        help="an autopilot parameter for the run (e.g. GUID_OPTIONS=16, MPC_XY_VEL_I_ACC=2)",
     )
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -617,7 +620,7 @@ def main() -> None:
     plot(results, args.figure)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
-        json.dumps({"machine": machine(), "ardupilot_parameters": parameters, **results}, indent=1)
+        json.dumps({"machine": machine(), "parameters": parameters, **results}, indent=1)
     )
     for autopilot, res in results.items():
         fit = res["runs"]["step"]["fit"]

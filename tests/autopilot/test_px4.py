@@ -61,10 +61,10 @@ def test_three_px4_vehicles_at_three_homes_fly_from_connect_to_disarm(
     distance, a, b, at = reported.closest()
     assert distance >= floor, f"{a} and {b} {distance:.2f} m apart at t = {at:.1f} s"
     v_max = mission.flock.max_speed_mps
-    assert reported.top_speed_mps <= v_max + SPEED_TOLERANCE_MPS, dict(
-        zip(reported.vehicles, reported.speed_mps.round(3), strict=True)
-    )
-    assert reported.top_speed_mps >= 0.85 * v_max
+    speeds = dict(zip(reported.vehicles, reported.speed_mps.round(3), strict=True))
+    print(f"top speeds {speeds}, closest {distance:.2f} m, floor {floor:.2f} m")
+    assert reported.top_speed_mps <= v_max + SPEED_TOLERANCE_MPS, speeds
+    assert reported.top_speed_mps >= 0.85 * v_max, speeds
     phases = flight.phases()
     tolerance = mission.world.start_tolerance_m
     for spec in mission.vehicles:
