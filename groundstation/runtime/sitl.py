@@ -21,7 +21,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
@@ -418,14 +418,41 @@ def _required(mission: Mission) -> dict[str, float]:
     return mission_parameters(mission, kind)
 
 
+SIMULATORS: dict[str, Callable[[Mission, Sequence[str]], SimProcess]] = {
+    "mavlink": lambda mission, extra: SitlProcess(mission, extra_args=extra),
+    "crazyflie": lambda mission, extra: ExperimentProcess(mission, extra_args=extra),
+}
+"""What stands in for a mission of one bridge kind (the kind's name, ``bridges.kinds``):
+simulated ArduCopter / PX4 vehicles over MAVLink, or simulated Crazyflies with their mocap
+rig. A new kind with a simulator adds its entry here."""
+
+
 def start_simulation(mission: Mission, extra_args: Sequence[str] = ()) -> SimProcess:
-    """The simulator that stands in for a mission's vehicles (and mocap)."""
-    if all(v.bridge == "crazyflie" for v in mission.vehicles):
-        return ExperimentProcess(mission, extra_args=extra_args)
-    return SitlProcess(mission, extra_args=extra_args)
+    """The simulator that stands in for a mission's vehicles (and mocap), by their kind.
+
+    Raises:
+        ConfigError: Vehicles of more than one kind, or of a kind without a simulator.
+    """
+    kinds = sorted({v.bridge for v in mission.vehicles})
+    if len(kinds) != 1:
+        raise ConfigError(
+            mission.source,
+            "vehicles",
+            "one simulator stands in for one kind of vehicle; this mission has "
+            + " and ".join(kinds),
+        )
+    start = SIMULATORS.get(kinds[0])
+    if start is None:
+        raise ConfigError(
+            mission.source,
+            "vehicles[0].bridge",
+            f"no simulator stands in for {kinds[0]} vehicles (simulated: {', '.join(SIMULATORS)})",
+        )
+    return start(mission, extra_args)
 
 
 __all__ = [
+    "SIMULATORS",
     "ExperimentProcess",
     "SimProcess",
     "SitlError",
