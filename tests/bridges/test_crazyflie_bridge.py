@@ -29,6 +29,7 @@ from bridges.base import (
 )
 from bridges.crazyflie import CrazyflieBridge
 from sim.crazyflie import CrazyflieConfig, CrazyflieSimServer, CrazyflieState
+from tests.bridges.clock import ManualClock
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str) -> float:
@@ -39,6 +40,12 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str) -> fl
             pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
         time.sleep(0.01)  # polling interval of a condition with a deadline
     return time.monotonic() - start
+
+
+def caught_up(bridge: CrazyflieBridge, clock: ManualClock) -> None:
+    """Wait until the link has run a cycle (its sends) at ``clock``'s time."""
+    now = clock()
+    wait_until(lambda: bridge.stats().time_s >= now, 2.0, f"a cycle of the link at {now}")
 
 
 def velocity(vx: float, vy: float, vz: float = 0.0) -> Setpoint:
@@ -90,18 +97,18 @@ def test_two_crazyflies_take_off_stream_velocities_and_land(sim: CrazyflieSimSer
         assert a.stats().latency_ms is not None  # cflib's ping answered by the sim
 
         before = {name: truth(sim, name).counts.velocity_setpoints for name in sim.names}
-        t0 = time.monotonic()
         a.send_setpoint(velocity(0.5, 0.0))
         b.send_setpoint(velocity(0.0, -0.4))
         wait_until(lambda: truth(sim, "cf1").position_m[0] > 0.4, 3.0, "cf1 to move +x")
         wait_until(lambda: truth(sim, "cf2").position_m[1] < -0.3, 3.0, "cf2 to move -y")
-        elapsed = time.monotonic() - t0
+        # Both streams ran in parallel (the rate on the station clock is
+        # test_setpoints_are_resent_on_their_grid's): each vehicle flew on the low-level
+        # commander, whose 0.5 s watchdog would have levelled it at a gap in its stream.
         for name, bridge in (("cf1", a), ("cf2", b)):
-            sent = truth(sim, name).counts.velocity_setpoints - before[name]
-            assert sent >= 18 * elapsed  # at least ~20 Hz each, in parallel
-            assert bridge.telemetry().max_setpoint_gap_s < 0.15
+            assert truth(sim, name).counts.velocity_setpoints > before[name]
+            assert truth(sim, name).control == "low-level"
+            assert bridge.telemetry().setpoints_sent > 0
         state = truth(sim, "cf1")
-        assert state.control == "low-level"
         assert state.velocity_mps[0] == pytest.approx(0.5, abs=0.05)
         pose = a.telemetry().pose
         assert pose is not None and pose.velocity_enu_mps[0] == pytest.approx(0.5, abs=0.1)
@@ -232,19 +239,84 @@ def test_forwarded_mocap_poses_reach_the_estimator_at_the_configured_rate() -> N
                 bridge.wait_ready(0.3)  # no external position yet: cannot be armed
             sent_before = server.state("cf1").counts.extpos
             t0 = time.monotonic()
-            count = 0
             while time.monotonic() - t0 < 1.0:  # 1 s of poses at ~200 Hz
                 now = time.monotonic()
                 bridge.forward_pose(Pose([1.5, 2.5, 0.0], [0.0, 0.0, 0.0], now, "mocap"))
-                count += 1
                 time.sleep(0.005)  # the pose stream's own period
+            # Rate-limited (exactly, on the station clock: test_extpos_is_rate_limited...):
+            # newer poses replaced older ones, and every one sent reached the estimator.
             wait_until(lambda: bridge.stats().extpos_superseded > 0, 1.0, "rate limit")
-            received = server.state("cf1").counts.extpos - sent_before
-            assert 20 <= received <= 28  # 25 Hz, not the 200 Hz offered
+            wait_until(
+                lambda: (
+                    server.state("cf1").counts.extpos - sent_before == bridge.stats().extpos_sent
+                ),
+                2.0,
+                "the poses sent to arrive",
+            )
             assert server.state("cf1").estimate_m == pytest.approx((0.5, 0.5, 0.0), abs=0.01)
             bridge.wait_ready(2.0)
             with pytest.raises(ValueError):
                 bridge.forward_pose(Pose([math.nan, 0.0, 0.0], [0.0, 0.0, 0.0], 0.0))
+    finally:
+        server.stop()
+
+
+def test_setpoints_are_resent_on_their_grid(sim: CrazyflieSimServer) -> None:
+    clock = ManualClock()  # the station clock stands still unless the test moves it
+    with CrazyflieBridge("a", sim.uris[0], clock=clock, setpoint_rate_hz=16.0) as bridge:
+        bridge.connect(5.0)
+        bridge.set_mode(FlightMode.GUIDED, 1.0)
+        before = truth(sim, "cf1").counts.packets_in
+        bridge.send_setpoint(velocity(0.0, 0.0))
+        wait_until(lambda: bridge.telemetry().setpoints_sent == 1, 2.0, "the first at once")
+        seen, expected = [], []
+        for k in range(1, 33):  # 1 s of station time in half setpoint periods
+            clock.advance(1 / 32)
+            caught_up(bridge, clock)
+            seen.append(bridge.telemetry().setpoints_sent)
+            expected.append(1 + k // 2)
+        assert seen == expected
+        assert bridge.telemetry().max_setpoint_gap_s == 1 / 16
+        bridge.stop_setpoints()
+        wait_until(lambda: bridge.stats().streaming_since_s is None, 2.0, "the stream to stop")
+        sent = bridge.telemetry().setpoints_sent
+        clock.advance(1.0)
+        caught_up(bridge, clock)
+        assert bridge.telemetry().setpoints_sent == sent == 17
+        assert truth(sim, "cf1").counts.packets_in > before
+
+
+def test_extpos_is_rate_limited_on_the_station_clock() -> None:
+    server = CrazyflieSimServer(
+        [CrazyflieConfig(name="cf1", start_position_m=(0.5, 0.5, 0.0), estimator="extpos")],
+        base_port=0,
+    )
+    server.start()
+    clock = ManualClock()
+    try:
+        with CrazyflieBridge("a", server.uris[0], clock=clock, extpos_rate_hz=32.0) as bridge:
+            bridge.connect(5.0)
+
+            def forward() -> None:
+                bridge.forward_pose(Pose([0.5, 0.5, 0.0], [0.0, 0.0, 0.0], clock(), "mocap"))
+
+            for _ in range(20):
+                forward()
+            wait_until(
+                lambda: bridge.stats().extpos_sent + bridge.stats().extpos_superseded >= 19,
+                2.0,
+                "the poses applied",
+            )
+            caught_up(bridge, clock)
+            assert bridge.stats().extpos_sent == 1  # the first at once, the rest replaced
+            forward()
+            sent = []
+            for _ in range(2):
+                clock.advance(1 / 64)
+                caught_up(bridge, clock)
+                sent.append(bridge.stats().extpos_sent)
+            assert sent == [1, 2]  # the newest pose, 1/32 s after the first
+            wait_until(lambda: server.state("cf1").counts.extpos == 2, 2.0, "both poses")
     finally:
         server.stop()
 
@@ -272,10 +344,8 @@ def test_connect_to_a_port_without_a_crazyflie_is_link_lost() -> None:
     port = probe.getsockname()[1]
     probe.close()  # nothing listens there now: ICMP port unreachable
     bridge = CrazyflieBridge("a", f"udp://127.0.0.1:{port}")
-    t0 = time.monotonic()
-    with pytest.raises(LinkLost):
-        bridge.connect(2.0)
-    assert time.monotonic() - t0 < 3.0
+    with pytest.raises(LinkLost, match="Connection refused"):
+        bridge.connect(30.0)  # the failure cflib reports (ICMP), not the timeout
     assert not bridge.telemetry().link_ok
     bridge.close()
     with pytest.raises(BridgeError, match="closed"):

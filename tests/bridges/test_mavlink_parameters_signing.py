@@ -120,10 +120,11 @@ def test_read_parameters_refuses_bad_names_and_needs_a_link(fleet: SimFleet) -> 
 
 def test_install_on_connect_then_only_signed_traffic_is_obeyed(fleet: SimFleet) -> None:
     with _bridge(fleet, signing_key=KEY, install_signing=True) as b:
+        started_s = time.monotonic()  # the bridge's clock
         b.connect(5.0)
         setup = b.signing_setup
         assert setup is not None and setup.setup_messages >= 1
-        assert 0.0 <= setup.confirmed_after_s < 5.0
+        assert 0.0 <= setup.confirmed_after_s <= time.monotonic() - started_s  # in connect
         assert setup.unsigned_accepted is False  # the simulated link is not a USB port
         (vehicle,) = fleet.state()
         assert vehicle.vehicle.counts.signing_setups >= 1

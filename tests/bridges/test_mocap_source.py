@@ -1,6 +1,10 @@
 """MocapSource end to end: the motioncapture ``mock`` type, and the simulated stream.
 
-Every wait is :meth:`MocapSource.wait_for` (or a polled condition) with a deadline.
+Every wait is :meth:`MocapSource.wait_for` (or a polled condition) with a deadline. The
+streams run in real time, so the rates and latencies they show depend on how fast the
+machine runs them: these tests bound them only where the stream itself sets them (a
+latency injected is a floor), and the tracker's arithmetic of rate and latency is tested
+exactly, in synthetic time, in test_mocap_tracker.py.
 """
 
 from __future__ import annotations
@@ -75,8 +79,10 @@ def test_mock_bodies_are_mapped_transformed_and_unknown_ones_ignored() -> None:
         assert snap.poses["beta"].yaw_enu_rad == pytest.approx(0.8, abs=1e-5)
         np.testing.assert_allclose(snap.poses["alpha"].velocity_enu_mps, 0.0, atol=1e-6)
         assert snap.counts.unknown_names == ("wand",) and snap.counts.unknown_bodies > 0
-        assert snap.rate_hz is not None and 80.0 <= snap.rate_hz <= 120.0
-        assert snap.active_warnings == frozenset()
+        assert snap.rate_hz is not None and snap.rate_hz > 0.0
+        # The body outside the map is ignored: never tracked, never warned about (the
+        # stream's own warnings, a rate below its band, depend on the machine's speed).
+        assert all(subject != "wand" for _, subject in snap.active_warnings)
         assert not source.dropped_out("alpha")
         assert source.pose("alpha") is not None and source.pose("alpha").source == "mocap"  # type: ignore[union-attr]
         with pytest.raises(KeyError):
@@ -187,7 +193,7 @@ def test_sim_stream_velocity_transform_and_latency(
     np.testing.assert_allclose(v1.velocity_enu_mps, [0.4, -0.2, 0.0], atol=0.03)
     np.testing.assert_allclose(snap.poses["v2"].position_enu_m, [2.0, 0.0, 1.0], atol=1e-9)
     assert v1.yaw_enu_rad == pytest.approx(0.3, abs=1e-9)
-    assert snap.latency_median_s is not None and 0.0 <= snap.latency_median_s < 0.02
+    assert snap.latency_median_s is not None and snap.latency_median_s >= 0.0  # one clock
     assert snap.counts.frames_missed == 0 and snap.counts.reader_malformed == 0
     assert snap.active_warnings == frozenset()
 
@@ -247,7 +253,7 @@ def test_sim_stream_latency_and_rate_warnings(
         lambda s: s.latency_median_s is not None and s.latency_median_s >= 0.045, 3.0
     )
     latency = source.snapshot().latency_median_s
-    assert latency is not None and 0.045 <= latency <= 0.07
+    assert latency is not None and latency >= 0.045  # the injected 0.05 s, at least
     server.set_latency(0.0)
     server.set_rate(50.0)
     assert source.wait_for(lambda s: ("rate", "stream") in s.active_warnings, 2.0)
@@ -276,6 +282,7 @@ def test_sim_stream_without_a_shared_clock_reports_server_latency_only() -> None
             return time.monotonic() + 1000.0
 
         cfg = MocapConfig({"cf1": "v1"}, window_s=WINDOW, max_latency_s=0.1)
+        opened_s = clock()
         with MocapSource.from_sim_stream(
             server.address, cfg, clock=clock, shared_clock=False
         ) as source:
@@ -283,8 +290,8 @@ def test_sim_stream_without_a_shared_clock_reports_server_latency_only() -> None
                 lambda s: s.latency_median_s is not None and "v1" in s.poses, 3.0
             )
             latency = source.snapshot().latency_median_s
-            assert latency is not None and 0.028 <= latency <= 0.04
+            assert latency is not None and latency >= 0.028  # the server's 0.03 s
             pose = source.snapshot().poses["v1"]
-            assert abs(pose.time_s - clock()) < 0.5
+            assert opened_s <= pose.time_s <= clock()  # on the station's clock
     finally:
         server.stop()
