@@ -19,7 +19,7 @@ from groundstation.missions import Mission, mission_from_mapping
 from groundstation.runtime.cycle import ControlCycle
 from groundstation.runtime.fleet import Fleet, Status
 from groundstation.runtime.records import FlightRecords
-from groundstation.runtime.sequence import OperatorQueue
+from groundstation.runtime.sequence import MissionSequence, OperatorQueue
 from groundstation.safety.monitors import SafetySupervisor
 from tests.runtime.memory_fleet import (
     InlineExecutor,
@@ -55,13 +55,26 @@ class Rig:
     operator: OperatorQueue
     cycle: ControlCycle
     dmpc: SyncDmpc
+    sequence: MissionSequence
     lines: list[str] = field(default_factory=list)
     min_separation_m: float = math.inf  # truth: closest two airborne vehicles came
 
     @classmethod
     def flocking(cls, mission: Mission, log: Any = None) -> Rig:
+        """In the air at the takeoff altitude, flocking (as the takeoff step leaves them)."""
+        rig = cls.on_ground(mission, log, airborne_m=mission.takeoff_altitude_m)
+        for v in rig.fleet:
+            v.status, v.took_off = Status.FLOCKING, True
+        rig.cycle.begin_flocking()
+        return rig
+
+    @classmethod
+    def on_ground(
+        cls, mission: Mission, log: Any = None, *, airborne_m: float | None = None
+    ) -> Rig:
+        """On the ground at their starts, idle: for the mission sequence to fly."""
         clock = SimClock()
-        vehicles = memory_fleet(mission, clock, airborne_m=mission.takeoff_altitude_m)
+        vehicles = memory_fleet(mission, clock, airborne_m=airborne_m)
         fleet = Fleet(mission, vehicles, executor=lambda _vid: InlineExecutor())
         supervisor = SafetySupervisor(mission.interlocks, mission.fence, fleet.ids)
         lines: list[str] = []
@@ -86,13 +99,31 @@ class Rig:
             sleep=clock.advance,
             before_cycle=operator.drain,
         )
-        for v in fleet:  # as the takeoff step leaves them
-            v.status, v.took_off = Status.FLOCKING, True
         dmpc = SyncDmpc(mission.flock, mission.admm)
         cycle.controller = dmpc
-        cycle.begin_flocking()
+        sequence = MissionSequence(
+            mission,
+            fleet,
+            supervisor,
+            records,
+            cycle,
+            operator,
+            clock=clock,
+            stop=cycle.stop,
+            wait=clock.advance,
+        )
         return cls(
-            mission, clock, vehicles, fleet, supervisor, records, operator, cycle, dmpc, lines
+            mission,
+            clock,
+            vehicles,
+            fleet,
+            supervisor,
+            records,
+            operator,
+            cycle,
+            dmpc,
+            sequence,
+            lines,
         )
 
     @property

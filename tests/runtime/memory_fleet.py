@@ -173,6 +173,7 @@ class MemoryVehicle:
         with self._lock:
             self._command("land")
             self.mode = FlightMode.LAND
+            self._takeoff_z = None
             self._sent.clear()
             self._active = None
 
@@ -218,6 +219,7 @@ class MemoryVehicle:
         with self._lock:
             while self._sent and self._sent[0][0] <= now - self._delay_s:
                 self._active = self._sent.popleft()[1]
+                self._takeoff_z = None  # the station flies it from its first setpoint
             accel = self._accel()
             if self.armed and not self.landed:
                 self.position_enu_m += h * self.velocity_enu_mps + 0.5 * h * h * accel
@@ -234,11 +236,9 @@ class MemoryVehicle:
         """The autopilot's acceleration command now (lock held)."""
         target = np.zeros(3)
         ff = np.zeros(3)
-        if self._takeoff_z is not None:
-            if self.position_enu_m[2] >= self._takeoff_z - 0.02:
-                self._takeoff_z = None  # up: it hovers until told otherwise
-            else:
-                target[2] = TAKEOFF_SPEED_MPS
+        if self._takeoff_z is not None:  # climbs to the height, then holds it
+            error = self._takeoff_z - self.position_enu_m[2]
+            target[2] = np.clip(2.0 * error, -TAKEOFF_SPEED_MPS, TAKEOFF_SPEED_MPS)
         elif self.mode is FlightMode.LAND:
             target[2] = -LAND_SPEED_MPS
         elif self.mode is FlightMode.GUIDED and self._active is not None:
