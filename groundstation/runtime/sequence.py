@@ -150,8 +150,6 @@ class MissionSequence:
         """The world origin every bridge was given (None until it is known)."""
         self.flock_s = 0.0
         """Time spent flocking."""
-        self.controller_processes = 1
-        """Processes that ran the controller workers (the summary's figure)."""
 
     # ------------------------------------------------------------------ operator (any thread)
 
@@ -207,8 +205,13 @@ class MissionSequence:
 
     # ------------------------------------------------------------------ the sequence
 
-    def run(self) -> FlightSummary:
-        """Run the mission's steps; always ends with every airborne vehicle landing."""
+    def run(self, *, controller_processes: int = 1) -> FlightSummary:
+        """Run the mission's steps; always ends with every airborne vehicle landing.
+
+        Args:
+            controller_processes: Processes that run the controller workers, the
+                station's included (for the summary).
+        """
         completed, reason = False, ""
         try:
             for step in self.mission.sequence:
@@ -250,17 +253,17 @@ class MissionSequence:
             finally:
                 self._records.phase = "done"
                 self._cycle.publish_snapshot()
-                summary = self._summary(completed, reason)
+                summary = self._summary(completed, reason, controller_processes)
         return summary
 
-    def _summary(self, completed: bool, reason: str) -> FlightSummary:
+    def _summary(self, completed: bool, reason: str, controller_processes: int) -> FlightSummary:
         self._cycle.update_landed(self._cycle.views(self._clock()))
         return self._records.summary(
             completed=completed,
             reason=reason,
             flock_s=self.flock_s,
             flocked=self._cycle.flock_start_s is not None,
-            controller_processes=self.controller_processes,
+            controller_processes=controller_processes,
         )
 
     def _wait_for_operator(self, step: str) -> None:

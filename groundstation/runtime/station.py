@@ -135,6 +135,8 @@ class Station:
             poses=poses,
             progress_interval_s=progress_interval_s,
         )
+        self.controller_processes = 1
+        """Processes that ran the controller workers (the station's included)."""
         self.phases = self._sequence.phases
         """Set when the mission step of that name starts (tests and the TUI wait on them)."""
 
@@ -154,11 +156,6 @@ class Station:
     def world_origin(self) -> GeodeticPoint | None:
         """The world origin every bridge was given (None until it is known)."""
         return self._sequence.world_origin
-
-    @property
-    def controller_processes(self) -> int:
-        """Processes that ran the controller workers (the station's included)."""
-        return self._sequence.controller_processes
 
     def snapshot(self) -> StationSnapshot | None:
         """The latest snapshot (any thread; None before the first)."""
@@ -228,7 +225,7 @@ class Station:
                     # do, on the CPUs this process no longer uses if it is pinned.
                     free = sorted(affinity - os.sched_getaffinity(0)) if affinity else None
                     self._cycle.controller = self._start_controllers(cpus, free)
-                return self._sequence.run()
+                return self._sequence.run(controller_processes=self.controller_processes)
             finally:
                 self.close()
         finally:
@@ -263,7 +260,7 @@ class Station:
         )
         if processes > 1:
             self._records.progress(f"controllers in {processes} processes ({n} vehicles)")
-        self._sequence.controller_processes = processes
+        self.controller_processes = processes
         return dmpc
 
 
