@@ -76,6 +76,9 @@ _INFINITY = 1e30
 _PRIMAL_TOL = 1e-7  # m: rows (distances, speeds) hold to this
 _PRUNE_MARGIN_M = 1e-3  # rows kept a little beyond the deviation bound
 _PLAN_TOLERANCE_M = 1e-6  # a shifted commitment within this of a row meets it
+_PRUNE_MARGIN_MPS = 1e-3  # speed rows kept a little beyond the bound of the inputs' reach
+_NONE = np.zeros(0, dtype=bool)
+_NONE.setflags(write=False)
 
 
 def safety_range_m(flock: FlockParams) -> float:
@@ -197,6 +200,78 @@ class FilterResult:
     solve_ms: float
 
 
+@dataclass(frozen=True, slots=True)
+class _FilterRows:
+    """What the filter's QP keeps from step to step (read-only arrays).
+
+    Attributes:
+        weights: (H m,) w_s of each input entry.
+        hessian: (H m, H m) diag(2 w).
+        a_eq: (m, H m) p(H)'s rows (Γ_p at H).
+        speed_rows: (S, H m) n·Γ_p(t) of the speed polygon, t = 1..H−1.
+        speed_x0: (S, 2m) n·Φ_p(t) (n·p(0) for the double integrator).
+        speed_limit: The speed polygon's bound v̄ · offset.
+        speed_ahead: (S,) t T_s ū: how far inputs inside ū move n·p in t steps.
+        speed_behind: (S,) (H − t) T_s ū: how fast a plan at rest at H can be at t.
+        input_rows: (H k, H m) the input polygon on each step.
+        input_limit: The input polygon's bound ū · offset.
+        gamma_q: (H, m, H m) Γ_q per step.
+        gamma_q_flat: (H m, H m) Γ_q stacked.
+        deviation: (H,) D(t) = ū (t T_s)².
+    """
+
+    weights: FloatArray
+    hessian: FloatArray
+    a_eq: FloatArray
+    speed_rows: FloatArray
+    speed_x0: FloatArray
+    speed_limit: float
+    speed_ahead: FloatArray
+    speed_behind: FloatArray
+    input_rows: FloatArray
+    input_limit: float
+    gamma_q: FloatArray
+    gamma_q_flat: FloatArray
+    deviation: FloatArray
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """Every array attribute."""
+        return tuple(
+            getattr(self, name)
+            for name in self.__slots__
+            if isinstance(getattr(self, name), np.ndarray)
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class _CouplingRows:
+    """The filter's coupling rows of one step: −ηᵀS_qΓ_t U <= upper.
+
+    Attributes:
+        rows: (k, H m) the hard rows.
+        upper: (k,) their bounds (relaxed where the shifted commitment falls short).
+        kinds: (k,) RowKind.SEPARATION or OBSTACLE.
+        short: (k,) rows relaxed, each with a soft row for the full distance.
+        n_short: How many.
+        soft_upper: (n_short,) the soft rows' bounds.
+    """
+
+    rows: FloatArray
+    upper: FloatArray
+    kinds: np.ndarray
+    short: np.ndarray
+    n_short: int
+    soft_upper: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class _Stacked:
+    """[A_eq; C] and [b_eq; c_upper] of a filter QP in one array each, as DAQP takes them."""
+
+    rows: FloatArray
+    bounds: FloatArray
+
+
 class SafetyFilter:
     """Vehicle i's filter: nominal inputs in, a committed plan that keeps its half out.
 
@@ -239,55 +314,44 @@ class SafetyFilter:
         return (phi @ x0 + gamma @ np.ravel(inputs)).reshape(self._flock.horizon, -1)
 
     @cached_property
-    def _fixed(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, np.ndarray]:
-        """(weights, polygon rows, polygon bounds without x0's part, speed rows' x0 map,
-        kinds)."""
+    def _fixed(self) -> _FilterRows:
+        """The rows and weights that do not change from step to step."""
         f, h, m = self._flock, self._flock.horizon, self._flock.dim
         weights = np.repeat(LATER_INPUT_DECAY ** np.arange(h), m)
         weights[:m] = FIRST_INPUT_WEIGHT
         poly = inscribed_polytope(m, f.polygon_sides)
         k = poly.normals.shape[0]
-        gamma_p, phi_p = self._maps[3], self._maps[5]
+        _, _, gamma_q, gamma_p, _, phi_p = self._maps
         # speeds p(1..H−1) inside v̄ (p(H) = 0 is an equality), inputs u(0..H−1) inside ū
         speed_rows = np.einsum("km,tmv->tkv", poly.normals, gamma_p[: h - 1]).reshape(-1, h * m)
         speed_x0 = np.einsum("km,tmx->tkx", poly.normals, phi_p[: h - 1]).reshape(-1, 2 * m)
         input_rows = np.zeros((h * k, h * m))
         for s in range(h):
             input_rows[s * k : (s + 1) * k, s * m : (s + 1) * m] = poly.normals
-        upper = np.concatenate(
-            [
-                np.full(speed_rows.shape[0], poly.offset * f.max_speed_mps),
-                np.full(input_rows.shape[0], poly.offset * f.max_accel_mps2),
-            ]
+        # What bounds the speed rows' n·p(t) for every plan with inputs inside ū that ends
+        # at rest: n·p(0) + t T_s ū ahead, (H − t) T_s ū back from p(H) = 0.
+        t = np.repeat(np.arange(1, h), k).astype(float)
+        reach = f.sample_time_s * f.max_accel_mps2
+        tt = f.sample_time_s * np.arange(1, h + 1)
+        rows = _FilterRows(
+            weights=weights,
+            hessian=np.diag(2.0 * weights),
+            a_eq=gamma_p[h - 1],
+            speed_rows=speed_rows,
+            speed_x0=speed_x0,
+            speed_limit=poly.offset * f.max_speed_mps,
+            speed_ahead=t * reach,
+            speed_behind=(h - t) * reach,
+            input_rows=input_rows,
+            input_limit=poly.offset * f.max_accel_mps2,
+            gamma_q=gamma_q,
+            gamma_q_flat=gamma_q.reshape(h * m, h * m),
+            deviation=f.max_accel_mps2 * tt * tt,
         )
-        kinds = np.concatenate(
-            [
-                np.full(speed_rows.shape[0], RowKind.VELOCITY, dtype=np.int8),
-                np.full(input_rows.shape[0], RowKind.INPUT, dtype=np.int8),
-            ]
-        )
-        return weights, np.vstack([speed_rows, input_rows]), upper, speed_x0, kinds
-
-    @cached_property
-    def _constant(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """(Hessian, p(H)'s row block, [p(H) rows; polygon rows], deviation bound (H,)).
-
-        The deviation bound D(t) = ū (t T_s)² is how far two plans from the same state
-        with inputs inside ū can be apart at t (Γ_q(t, s) = (t − s − ½) T_s² I): a row
-        whose shifted commitment clears it by more than that binds no plan, and is left
-        out (an exact pruning).
-        """
-        f, h = self._flock, self._flock.horizon
-        weights, poly_rows, _, _, _ = self._fixed
-        gamma_p = self._maps[3]
-        a_eq = gamma_p[h - 1]
-        t = f.sample_time_s * np.arange(1, h + 1)
-        return (
-            np.diag(2.0 * weights),
-            a_eq,
-            np.vstack([a_eq, poly_rows]),
-            f.max_accel_mps2 * t * t,
-        )
+        for arr in rows.arrays():
+            if arr is not rows.hessian:  # DAQP takes H as a writable buffer
+                arr.setflags(write=False)
+        return rows
 
     def build(
         self,
@@ -302,8 +366,12 @@ class SafetyFilter:
 
         The equality rows are the rest at the end, p(H) = 0. Rows the warm inputs miss
         from ``x0`` (by more than solver tolerance) are relaxed to what they achieve,
-        with a soft row for the full distance (``QpMatrices.soft``). Coupling rows that
-        no plan can violate (see :attr:`_constant`) are left out.
+        with a soft row for the full distance (``QpMatrices.soft``). Rows that no plan of
+        the QP can violate are left out (an exact pruning, docs/paper-notes.md,
+        "Rows the filter leaves out"): speed rows that the inputs' bound ū cannot reach
+        from p(0) nor back from rest at H, and coupling rows whose shifted commitment
+        clears them by more than the deviation bound D(t) = ū (t T_s)², how far two
+        plans from the same state with inputs inside ū can be apart at t.
 
         Args:
             x0: (2m,) measured state.
@@ -313,31 +381,110 @@ class SafetyFilter:
             obstacle_position_m: (n_o, H, m) obstacle positions at t = 1..H (17).
             obstacle_radius_m: (n_o,) r_o of each.
         """
+        qp, warm, _ = self._build(
+            x0, nominal_inputs, own, others_m, obstacle_position_m, obstacle_radius_m
+        )
+        return qp, warm
+
+    def _build(
+        self,
+        x0: FloatArray,
+        nominal_inputs: FloatArray,
+        own: CommittedPlan,
+        others_m: FloatArray,
+        obstacle_position_m: FloatArray,
+        obstacle_radius_m: FloatArray,
+    ) -> tuple[QpMatrices, FloatArray, _Stacked]:
+        """:meth:`build`, and every row with its bounds stacked as DAQP takes them
+        ([A_eq; C] and [b_eq; c_upper], of which the QP's arrays are views)."""
         h, m = self._flock.horizon, self._flock.dim
-        weights, poly_rows, poly_upper, speed_x0, poly_kinds = self._fixed
-        hessian, a_eq, _, reach = self._constant
-        _, _, gamma_q, _, phi_q, phi_p = self._maps
-        g = -2.0 * weights * np.ravel(nominal_inputs)
-        b_eq = -(phi_p[h - 1] @ x0)  # rest at the end: p(H) = Φ_p x0 + Γ_p U = 0
-        upper = poly_upper.copy()
-        upper[: speed_x0.shape[0]] -= speed_x0 @ x0
+        fx = self._fixed
+        _, _, _, _, phi_q, phi_p = self._maps
+        g = -2.0 * fx.weights * np.ravel(nominal_inputs)
         warm_inputs = np.asarray(own.inputs, dtype=float)
+        # Speed rows: n·p(t) <= v̄' with n·p(t) <= min(n·p(0) + t T_s ū, (H − t) T_s ū).
+        speed_p0 = fx.speed_x0 @ x0  # n·p(0) of every speed row
+        keep = np.minimum(speed_p0 + fx.speed_ahead, fx.speed_behind) > (
+            fx.speed_limit - _PRUNE_MARGIN_MPS
+        )
+        n_speed = int(np.count_nonzero(keep))
         free_q = phi_q @ x0  # (H, m) input-free positions
-        warm_q = self.states(x0, warm_inputs)[:, :m]
+        warm_q = free_q + (fx.gamma_q_flat @ np.ravel(warm_inputs)).reshape(h, m)
         mine = own.positions_m
         # Half-spaces against the midpoints of the announced plans (r_n / 2 each side),
         # then the obstacles (16) about the own announced plan (r_o).
-        n_mates = others_m.shape[0]
-        points = np.concatenate([0.5 * (mine[None] + others_m), obstacle_position_m])
-        no = np.zeros(0, dtype=bool)
-        if points.shape[0] == 0:
-            return QpMatrices(hessian, g, a_eq, b_eq, poly_rows, upper, poly_kinds, no), warm_inputs
-        radii = np.concatenate(
-            [
-                np.full(n_mates, 0.5 * self._r_sep + ROW_MARGIN_M),
-                np.asarray(obstacle_radius_m, dtype=float) + ROW_MARGIN_M,
-            ]
+        n_mates, n_obs = others_m.shape[0], obstacle_position_m.shape[0]
+        coupling = None
+        if n_mates or n_obs:
+            coupling = self._coupling(
+                mine, warm_q, free_q, others_m, obstacle_position_m, obstacle_radius_m
+            )
+        n_rows, n_short = 0, 0
+        if coupling is not None:
+            n_rows, n_short = coupling.rows.shape[0], coupling.n_short
+        ne, n_in = m, fx.input_rows.shape[0]
+        total = ne + n_speed + n_in + n_rows + n_short
+        a = np.empty((total, h * m))
+        bounds = np.empty(total)
+        kinds = np.empty(total - ne, dtype=np.int8)
+        a[:ne] = fx.a_eq
+        bounds[:ne] = -(phi_p[h - 1] @ x0)  # rest at the end: p(H) = Φ_p x0 + Γ_p U = 0
+        at = ne
+        if n_speed:
+            a[at : at + n_speed] = fx.speed_rows[keep]
+            bounds[at : at + n_speed] = fx.speed_limit - speed_p0[keep]
+            at += n_speed
+        a[at : at + n_in] = fx.input_rows
+        bounds[at : at + n_in] = fx.input_limit
+        kinds[:n_speed] = RowKind.VELOCITY
+        kinds[n_speed : n_speed + n_in] = RowKind.INPUT
+        at += n_in
+        soft = np.zeros(total - ne, dtype=bool)
+        if coupling is not None:
+            a[at : at + n_rows] = coupling.rows
+            bounds[at : at + n_rows] = coupling.upper
+            kinds[at - ne : at - ne + n_rows] = coupling.kinds
+            if n_short:
+                short = coupling.short
+                a[at + n_rows :] = coupling.rows[short]
+                bounds[at + n_rows :] = coupling.soft_upper
+                kinds[at - ne + n_rows :] = coupling.kinds[short]
+                soft[at - ne + n_rows :] = True
+        qp = QpMatrices(
+            fx.hessian,
+            g,
+            a[:ne],
+            bounds[:ne],
+            a[ne:],
+            bounds[ne:],
+            kinds,
+            soft if n_short else _NONE,
         )
+        return qp, warm_inputs, _Stacked(a, bounds)
+
+    def _coupling(
+        self,
+        mine: FloatArray,
+        warm_q: FloatArray,
+        free_q: FloatArray,
+        others_m: FloatArray,
+        obstacle_position_m: FloatArray,
+        obstacle_radius_m: FloatArray,
+    ) -> _CouplingRows | None:
+        """The half-space rows of the pairs, then the obstacles' rows, after pruning."""
+        fx = self._fixed
+        n_mates = others_m.shape[0]
+        if obstacle_position_m.shape[0]:
+            points = np.concatenate([0.5 * (mine[None] + others_m), obstacle_position_m])
+            radii = np.concatenate(
+                [
+                    np.full(n_mates, 0.5 * self._r_sep + ROW_MARGIN_M),
+                    np.asarray(obstacle_radius_m, dtype=float) + ROW_MARGIN_M,
+                ]
+            )
+        else:
+            points = 0.5 * (mine[None] + others_m)
+            radii = np.full(n_mates, 0.5 * self._r_sep + ROW_MARGIN_M)
         eta = _unit(mine[None] - points, fallback=lambda: warm_q[None] - points)  # (G, H, m)
         if obstacle_position_m.shape[0] and np.any(
             obstacle_position_m[:, -1] != obstacle_position_m[:, 0]
@@ -347,30 +494,23 @@ class SafetyFilter:
             )
         achieved = np.einsum("gtm,gtm->gt", eta, warm_q[None] - points)
         clear = achieved - radii[:, None]
-        g_idx, t_idx = np.nonzero(clear < reach[None] + _PRUNE_MARGIN_M)
+        g_idx, t_idx = np.nonzero(clear < fx.deviation[None] + _PRUNE_MARGIN_M)
         if g_idx.size == 0:
-            return QpMatrices(hessian, g, a_eq, b_eq, poly_rows, upper, poly_kinds, no), warm_inputs
+            return None
         e = eta[g_idx, t_idx]  # (k, m)
-        rows = -np.einsum("km,kmv->kv", e, gamma_q[t_idx])  # −ηᵀS_qΓ_t U <= const − r
+        rows = np.matmul(e[:, None, :], fx.gamma_q[t_idx])[:, 0]  # ηᵀS_qΓ_t
+        np.negative(rows, out=rows)  # −ηᵀS_qΓ_t U <= const − r
         const = np.einsum("km,km->k", e, free_q[t_idx] - points[g_idx, t_idx])
         r_k = radii[g_idx]
+        kind = np.where(g_idx >= n_mates, RowKind.OBSTACLE, RowKind.SEPARATION).astype(np.int8)
         # As in P_i: where the shifted commitment falls short (by more than solver
         # tolerance), the hard row asks 1 mm less than it achieves, a soft row the rest.
         short = clear[g_idx, t_idx] < -_PLAN_TOLERANCE_M
-        r_hard = np.where(short, achieved[g_idx, t_idx] - 1e-3, r_k) if short.any() else r_k
-        kind = np.full(g_idx.size, RowKind.SEPARATION, dtype=np.int8)
-        kind[g_idx >= n_mates] = RowKind.OBSTACLE
-        if short.any():
-            c = np.vstack([poly_rows, rows, rows[short]])
-            c_upper = np.concatenate([upper, const - r_hard, (const - r_k)[short]])
-            kinds = np.concatenate([poly_kinds, kind, kind[short]])
-        else:
-            c = np.vstack([poly_rows, rows])
-            c_upper = np.concatenate([upper, const - r_hard])
-            kinds = np.concatenate([poly_kinds, kind])
-        soft = np.zeros(c.shape[0], dtype=bool)
-        soft[poly_rows.shape[0] + rows.shape[0] :] = True
-        return QpMatrices(hessian, g, a_eq, b_eq, c, c_upper, kinds, soft), warm_inputs
+        if not short.any():
+            return _CouplingRows(rows, const - r_k, kind, short, 0, const[:0])
+        r_hard = np.where(short, achieved[g_idx, t_idx] - 1e-3, r_k)
+        n_short = int(np.count_nonzero(short))
+        return _CouplingRows(rows, const - r_hard, kind, short, n_short, (const - r_k)[short])
 
     def solve(
         self,
@@ -388,7 +528,9 @@ class SafetyFilter:
         """
         x0 = np.asarray(x0, dtype=float)
         nominal = np.asarray(nominal_inputs, dtype=float)
-        qp, warm = self.build(x0, nominal, own, others_m, obstacle_position_m, obstacle_radius_m)
+        qp, warm, stacked = self._build(
+            x0, nominal, own, others_m, obstacle_position_m, obstacle_radius_m
+        )
         relaxed = bool(qp.soft.any())
         start = time.perf_counter()
         if relaxed:
@@ -396,12 +538,13 @@ class SafetyFilter:
             u = sol.u if sol.solved else None
             changed = True
         else:
-            u, changed = self._solve_direct(qp, nominal)
+            u, changed = self._solve_direct(qp, stacked, nominal)
         solve_ms = 1e3 * (time.perf_counter() - start)
         n_mates = others_m.shape[0]
         if u is None:
             return FilterResult(own, True, True, relaxed, np.full(n_mates, -math.inf), solve_ms)
-        inputs = u.reshape(self._flock.horizon, self._flock.dim)
+        m = self._flock.dim
+        inputs = u.reshape(self._flock.horizon, m)
         # The polygons hold to the solver's tolerance: bring a vertex that lies a hair
         # outside ū back onto it (the plan is rolled out from the inputs applied).
         norms = np.linalg.norm(inputs, axis=1)
@@ -409,29 +552,34 @@ class SafetyFilter:
         if over.any():
             inputs[over] *= (self._flock.max_accel_mps2 / norms[over])[:, None]
         states = self.states(x0, inputs)
+        states.setflags(write=False)
+        inputs.setflags(write=False)
         plan = CommittedPlan(k, states, inputs)
-        slack = half_slack(states[0, : self._flock.dim], own, others_m, self._r_sep)
-        return FilterResult(plan, changed, False, relaxed, frozen_array(slack), solve_ms)
+        slack = half_slack(states[0, :m], own, others_m, self._r_sep)
+        slack.setflags(write=False)
+        return FilterResult(plan, changed, False, relaxed, slack, solve_ms)
 
-    def _solve_direct(self, qp: QpMatrices, nominal: FloatArray) -> tuple[FloatArray | None, bool]:
+    def _solve_direct(
+        self, qp: QpMatrices, stacked: _Stacked, nominal: FloatArray
+    ) -> tuple[FloatArray | None, bool]:
         """(inputs, whether u(0) moved) by DAQP on every row; (None, True) if infeasible."""
         import daqp
 
-        _, _, fixed_rows, _ = self._constant
-        ne, n_fixed = qp.a_eq.shape[0], fixed_rows.shape[0]
-        c = np.asarray(qp.c)
-        a = np.vstack([fixed_rows, c[n_fixed - ne :]]) if c.shape[0] > n_fixed - ne else fixed_rows
-        upper = np.concatenate([qp.b_eq, qp.c_upper])
+        ne = qp.a_eq.shape[0]
+        upper = stacked.bounds
         lower = np.full(upper.size, -_INFINITY)
         lower[:ne] = qp.b_eq
         sense = np.zeros(upper.size, dtype=np.int32)
         sense[:ne] = _DAQP_EQUALITY
-        x, _, flag, _ = daqp.solve(qp.h, qp.g, a, upper, lower, sense, primal_tol=_PRIMAL_TOL)
+        x, _, flag, _ = daqp.solve(
+            qp.h, qp.g, stacked.rows, upper, lower, sense, primal_tol=_PRIMAL_TOL
+        )
         if flag != 1:
             return None, True
         u = np.asarray(x, dtype=float)
         m = self._flock.dim
-        return u, float(np.linalg.norm(u[:m] - nominal[0])) > UNCHANGED_TOLERANCE_MPS2
+        du = u[:m] - nominal[0]
+        return u, math.sqrt(float(du @ du)) > UNCHANGED_TOLERANCE_MPS2
 
 
 def _beside_ray(

@@ -17,6 +17,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from groundstation.control.committed import (
+    FIRST_INPUT_WEIGHT,
+    LATER_INPUT_DECAY,
     CommittedPlan,
     SafetyFilter,
     braking_plan,
@@ -195,6 +197,81 @@ def test_a_moving_obstacle_is_kept_off_its_ray_not_just_for_the_horizon() -> Non
     assert r.relaxed  # the plan at rest on the ray was not safe: the row is relaxed
     # ... and the new plan moves off the ray as far as one plan allows
     assert abs(float(r.plan.positions_m[-1, 1])) > abs(float(own.positions_m[-1, 1]))
+
+
+def _full_filter_qp(
+    flock: FlockParams, x0: np.ndarray, nominal: np.ndarray
+) -> tuple[np.ndarray, ...]:
+    """The filter's QP without mates or obstacles, every speed row in, written out here:
+    Σ_s w_s ||u(s) − u_nom(s)||², (3), the ū and v̄ polygons, p(H) = 0."""
+    h, m = flock.horizon, flock.dim
+    poly = inscribed_polytope(m, flock.polygon_sides)
+    phi, gamma = DoubleIntegrator(m, flock.sample_time_s).prediction(h)
+    gamma_p = gamma.reshape(h, 2 * m, h * m)[:, m:]
+    p0 = phi.reshape(h, 2 * m, 2 * m)[:, m:] @ x0  # (H, m): p without inputs
+    w = np.repeat(LATER_INPUT_DECAY ** np.arange(h), m)
+    w[:m] = FIRST_INPUT_WEIGHT
+    speed = np.einsum("km,tmv->tkv", poly.normals, gamma_p[: h - 1]).reshape(-1, h * m)
+    speed_b = (poly.offset * flock.max_speed_mps - p0[: h - 1] @ poly.normals.T).reshape(-1)
+    inputs = np.kron(np.eye(h), poly.normals)
+    a = np.vstack([gamma_p[h - 1], speed, inputs])
+    upper = np.concatenate(
+        [-p0[h - 1], speed_b, np.full(inputs.shape[0], poly.offset * flock.max_accel_mps2)]
+    )
+    lower = np.full(upper.size, -1e30)
+    lower[:m] = upper[:m]
+    sense = np.zeros(upper.size, dtype=np.int32)
+    sense[:m] = 5  # equality
+    return np.diag(2.0 * w), -2.0 * w * nominal.reshape(-1), a, upper, lower, sense
+
+
+# v̄ = 0.5 m/s with ū = 1 m/s² and H = 8: a plan can speed up to v̄ and still stop
+# within H, so speed rows bind in the middle of the horizon.
+_SLOW = dataclasses.replace(_FLOCK, max_speed_mps=0.5)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    speed=st.floats(0.0, 1.0),
+    angle=st.floats(0.0, 2 * np.pi),
+    push=st.floats(0.0, 1.0),
+    turn=st.floats(0.0, 2 * np.pi),
+)
+def test_the_speed_rows_the_filter_leaves_out_cannot_bind(
+    speed: float, angle: float, push: float, turn: float
+) -> None:
+    # Speeds up to v̄ and any nominal input: the filter's plan is the optimum of the QP
+    # with every speed row, though it leaves out those that no plan ending at rest can reach.
+    import daqp
+
+    flock = _SLOW
+    poly = inscribed_polytope(2, flock.polygon_sides)
+    direction = np.array([np.cos(angle), np.sin(angle)])
+    x0 = np.concatenate([[0.0, 0.0], speed * poly.offset * flock.max_speed_mps * direction])
+    own = braking_plan(0, x0, flock)
+    along = push * flock.max_accel_mps2 * np.array([np.cos(turn), np.sin(turn)])
+    nominal = np.tile(along, (flock.horizon, 1))
+    filt = SafetyFilter(flock, flock.r_sep_m)
+    none = np.zeros((0, flock.horizon, 2))
+    qp, _ = filt.build(x0, nominal, own, none, none, np.zeros(0))
+    k = poly.normals.shape[0]
+    assert flock.horizon * k <= qp.c.shape[0] < (2 * flock.horizon - 1) * k  # some left out
+    r = filt.solve(0, x0, nominal, own, none, none, np.zeros(0))
+    x, _, flag, _ = daqp.solve(*_full_filter_qp(flock, x0, nominal), primal_tol=1e-7)
+    assert flag == 1 and not r.fallback
+    np.testing.assert_allclose(r.plan.inputs.reshape(-1), x, atol=1e-9)
+    speeds = r.plan.states[:-1, 2:] @ poly.normals.T
+    assert speeds.max() <= poly.offset * flock.max_speed_mps + 1e-9
+
+
+def test_the_filter_leaves_out_every_speed_row_where_a_plan_to_rest_cannot_reach_v_bar() -> None:
+    # _FLOCK: v̄ = ū = 1, H = 8: a plan that ends at rest is slower than (H − t) T_s ū
+    # <= 0.7 m/s < v̄ cos(π/8) at every t, so no speed row can bind.
+    filt = SafetyFilter(_FLOCK, _FLOCK.r_sep_m)
+    x0 = np.array([0.0, 0.0, 0.3, 0.0])
+    none = np.zeros((0, 8, 2))
+    qp, _ = filt.build(x0, np.zeros((8, 2)), braking_plan(0, x0, _FLOCK), none, none, np.zeros(0))
+    assert qp.c.shape[0] == 8 * inscribed_polytope(2, _FLOCK.polygon_sides).normals.shape[0]
 
 
 # ----------------------------------------------------------------- the flock, adversarially
