@@ -80,7 +80,7 @@ class BridgeKind:
         response_delay_s: Default dead time between a setpoint's sending and its
             effect, by autopilot (``""`` for a kind without a choice).
         velocity_lead: Where in a control step a flock setpoint's velocity target lies,
-            by autopilot (``runtime.station``'s ``_flock_setpoint``).
+            by autopilot (``runtime.cycle``'s ``ControlCycle.flock_setpoint``).
     """
 
     name: str

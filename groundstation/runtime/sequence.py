@@ -559,7 +559,7 @@ class MissionSequence:
             return False
         v.status = Status.FLOCKING
         v.took_off = True
-        v.bridge.send_setpoint(self._cycle.hover(v, pose))
+        self._cycle.send(v, self._cycle.hover(v, pose), None)  # through the choke point
         if tel.mode is FlightMode.HOLD:  # the autopilot's own end of takeoff (PX4)
             v.guided_due_s = now + GUIDED_AFTER_TAKEOFF_DELAY_S
             line = (
@@ -583,7 +583,7 @@ class MissionSequence:
         for v in self._fleet:
             pose = v.bridge.telemetry().pose
             if v.status == Status.FLOCKING and pose is not None:
-                v.bridge.send_setpoint(self._cycle.hover(v, pose))
+                self._cycle.send(v, self._cycle.hover(v, pose), None)
 
     def _land_all(self, why: str) -> None:
         for v in self._fleet:

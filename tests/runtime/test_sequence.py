@@ -3,7 +3,9 @@ operator's queue between threads."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
+from typing import Any
 
 import pytest
 
@@ -32,6 +34,36 @@ def test_the_whole_mission_flies_from_the_ground_and_lands_in_simulated_time() -
         assert summary.missed_deadlines == 0  # a step takes no simulated time
     finally:
         r.close()
+
+
+def test_every_setpoint_of_the_mission_goes_through_the_choke_point() -> None:
+    # A steep altitude hold asks for more than the climb limit wherever a vehicle is 0.1 m
+    # off its height: the hover sent when a takeoff ends and the one sent when the flock
+    # step ends come from the sequence, not from a cycle, and must be clamped too.
+    mission = dataclasses.replace(
+        four_vehicles(), settings=dataclasses.replace(four_vehicles().settings, altitude_gain=30.0)
+    )
+    r = Rig.on_ground(mission)
+    sent: list[Any] = []
+    for bridge in r.vehicles.values():
+        original = bridge.send_setpoint
+
+        def record(setpoint: Any, original: Any = original) -> None:
+            sent.append(setpoint)
+            original(setpoint)
+
+        bridge.send_setpoint = record  # type: ignore[method-assign]
+    try:
+        summary = r.sequence.run()
+        assert summary.completed, (summary.reason, r.lines)
+    finally:
+        r.close()
+    limits = mission.limits
+    assert len(sent) > 0.9 * 4 * 30.0 / mission.flock.sample_time_s
+    assert max(sp.velocity_enu_mps[2] for sp in sent) == pytest.approx(limits.max_climb_mps)
+    for sp in sent:
+        assert sp.is_finite()
+        assert -limits.max_descent_mps <= sp.velocity_enu_mps[2] <= limits.max_climb_mps
 
 
 def test_a_vehicle_that_refuses_to_arm_aborts_the_mission_and_the_armed_ones_land() -> None:
