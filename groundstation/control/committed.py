@@ -78,6 +78,8 @@ _PRUNE_MARGIN_M = 1e-3  # rows kept a little beyond the deviation bound
 _PLAN_TOLERANCE_M = 1e-6  # a shifted commitment within this of a row meets it
 _PRUNE_MARGIN_MPS = 1e-3  # speed rows kept a little beyond the bound of the inputs' reach
 _NONE = np.zeros(0, dtype=bool)
+_SEPARATION = np.int8(RowKind.SEPARATION)  # RowKind.OBSTACLE is the next one
+assert RowKind.OBSTACLE == RowKind.SEPARATION + 1
 _NONE.setflags(write=False)
 
 
@@ -215,8 +217,8 @@ class _FilterRows:
         speed_behind: (S,) (H − t) T_s ū: how fast a plan at rest at H can be at t.
         input_rows: (H k, H m) the input polygon on each step.
         input_limit: The input polygon's bound ū · offset.
-        gamma_q: (H, m, H m) Γ_q per step.
         gamma_q_flat: (H m, H m) Γ_q stacked.
+        position_weights_neg: (H, H) −c_t(s), where Γ_q at t is c_t ⊗ I.
         deviation: (H,) D(t) = ū (t T_s)².
     """
 
@@ -230,8 +232,8 @@ class _FilterRows:
     speed_behind: FloatArray
     input_rows: FloatArray
     input_limit: float
-    gamma_q: FloatArray
     gamma_q_flat: FloatArray
+    position_weights_neg: FloatArray
     deviation: FloatArray
 
     def arrays(self) -> tuple[np.ndarray, ...]:
@@ -333,6 +335,11 @@ class SafetyFilter:
         t = np.repeat(np.arange(1, h), k).astype(float)
         reach = f.sample_time_s * f.max_accel_mps2
         tt = f.sample_time_s * np.arange(1, h + 1)
+        # (3): q(t) = Φ_q x0 + Σ_s c_t(s) u(s), c_t(s) = (t − s − ½) T_s² for s < t: the
+        # position rows of Γ are c_t ⊗ I, so a row ηᵀS_qΓ_t is c_t ⊗ ηᵀ.
+        weights_q = gamma_q[:, 0, ::m].copy()  # (H, H) c_t(s)
+        if not np.array_equal(np.kron(weights_q, np.eye(m)), gamma_q.reshape(h * m, h * m)):
+            raise AssertionError("the position rows of (3) are not c_t ⊗ I")
         rows = _FilterRows(
             weights=weights,
             hessian=np.diag(2.0 * weights),
@@ -344,8 +351,8 @@ class SafetyFilter:
             speed_behind=(h - t) * reach,
             input_rows=input_rows,
             input_limit=poly.offset * f.max_accel_mps2,
-            gamma_q=gamma_q,
             gamma_q_flat=gamma_q.reshape(h * m, h * m),
+            position_weights_neg=-weights_q,
             deviation=f.max_accel_mps2 * tt * tt,
         )
         for arr in rows.arrays():
@@ -498,11 +505,12 @@ class SafetyFilter:
         if g_idx.size == 0:
             return None
         e = eta[g_idx, t_idx]  # (k, m)
-        rows = np.matmul(e[:, None, :], fx.gamma_q[t_idx])[:, 0]  # ηᵀS_qΓ_t
-        np.negative(rows, out=rows)  # −ηᵀS_qΓ_t U <= const − r
+        # −ηᵀS_qΓ_t U <= const − r, and S_qΓ_t = c_t ⊗ I (see _FilterRows.position_weights)
+        rows = (fx.position_weights_neg[t_idx][:, :, None] * e[:, None, :]).reshape(e.shape[0], -1)
         const = np.einsum("km,km->k", e, free_q[t_idx] - points[g_idx, t_idx])
         r_k = radii[g_idx]
-        kind = np.where(g_idx >= n_mates, RowKind.OBSTACLE, RowKind.SEPARATION).astype(np.int8)
+        kind = (g_idx >= n_mates).astype(np.int8)  # 0 pair, 1 obstacle
+        kind += _SEPARATION
         # As in P_i: where the shifted commitment falls short (by more than solver
         # tolerance), the hard row asks 1 mm less than it achieves, a soft row the rest.
         short = clear[g_idx, t_idx] < -_PLAN_TOLERANCE_M
