@@ -151,9 +151,7 @@ class LdpFactor:
 
     def linear(self, g: np.ndarray) -> np.ndarray:
         """(nv,) linear term in v: L⁻¹ g."""
-        return np.einsum("jab,jb->ja", self._linv, g.reshape(self.blocks, self.block)).reshape(
-            self.nv
-        )
+        return np.matmul(self._linv, g.reshape(self.blocks, self.block, 1)).reshape(self.nv)
 
     def block_rows(self, block: np.ndarray) -> np.ndarray:
         """(blocks, r, b) ``block`` (r, b) in v on each diagonal block j: block L_j⁻ᵀ
@@ -170,9 +168,7 @@ class LdpFactor:
 
     def back(self, v: np.ndarray) -> np.ndarray:
         """(nv,) u = L⁻ᵀ v."""
-        return np.einsum("jab,jb->ja", self._linv_t, v.reshape(self.blocks, self.block)).reshape(
-            self.nv
-        )
+        return np.matmul(self._linv_t, v.reshape(self.blocks, self.block, 1)).reshape(self.nv)
 
 
 def _rows_in_v(factor: LdpFactor, c: FloatArray | BlockRows, rows: np.ndarray) -> FloatArray:
@@ -421,13 +417,19 @@ class _DaqpRestricted:
         """
         ns, nv, ne, k = int(np.count_nonzero(soft)), qp.nv, qp.a_eq.shape[0], rows.size
         n = ns + nv
-        a = np.zeros((ne + k + ns, n))
-        a[:ne, ns:] = self._eq_v
-        if k:
-            a[ne : ne + k, ns:] = self._rows_v[self._slot[rows]]
-        slack = np.arange(ns)
-        a[ne + np.flatnonzero(soft), slack] = -1.0  # row - s <= upper
-        a[ne + k + slack, slack] = -1.0  # -s <= 0
+        slots = self._slot[rows]
+        if ns:
+            a = np.zeros((ne + k + ns, n))
+            a[:ne, ns:] = self._eq_v
+            a[ne : ne + k, ns:] = self._rows_v[slots]
+            slack = np.arange(ns)
+            a[ne + np.flatnonzero(soft), slack] = -1.0  # row - s <= upper
+            a[ne + k + slack, slack] = -1.0  # -s <= 0
+        else:
+            a = np.empty((ne + k, n))
+            a[:ne] = self._eq_v
+            if k:
+                np.take(self._rows_v, slots, axis=0, out=a[ne:])
         upper = np.empty(ne + k + ns)
         lower = np.full(upper.size, -_INF)
         upper[:ne] = lower[:ne] = qp.b_eq
@@ -441,10 +443,11 @@ class _DaqpRestricted:
             active = np.zeros(qp.c.shape[0], dtype=bool)
             active[self._active_rows] = True
             sense[ne + np.flatnonzero(active[rows])] = _DAQP_ACTIVE
-            soft_rows = rows[np.flatnonzero(soft)]
-            active[:] = False
-            active[self._active_slacks] = True
-            sense[ne + k + np.flatnonzero(active[soft_rows])] = _DAQP_ACTIVE
+            if ns:
+                soft_rows = rows[np.flatnonzero(soft)]
+                active[:] = False
+                active[self._active_slacks] = True
+                sense[ne + k + np.flatnonzero(active[soft_rows])] = _DAQP_ACTIVE
         eye = identity(n)  # the model holds its own reference to it
         model = daqp.Model()
         model.settings = {"primal_tol": self._eps_abs}

@@ -150,7 +150,9 @@ def test_half_space_implies_the_distance(
     # from q and o themselves; Cauchy-Schwarz makes it an inner approximation.
     n = separating_normal(plan, plan_other, np.array([1.0, 0.0]))
     if n @ (q - o) >= r:
-        assert np.linalg.norm(q - o) >= r * (1.0 - 1e-12)
+        # math.hypot, not np.linalg.norm: the latter squares first and underflows to 0
+        # for distances below ~1e-154 (hypothesis found one).
+        assert math.hypot(*(q - o)) >= r * (1.0 - 1e-12)
 
 
 def test_half_space_is_tight_along_its_normal() -> None:
