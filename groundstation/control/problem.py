@@ -211,6 +211,17 @@ class ProblemStructure:
         )
 
     @cached_property
+    def _position_weights(self) -> FloatArray:
+        """(H, H) c_t(s) = (t − s − ½) T_s² for s < t, else 0: the position rows of Γ at t
+        are c_t ⊗ I (checked here), q(t) = Φ_q x0 + Σ_s c_t(s) u(s)."""
+        gamma_q = self._selectors[0]
+        m, h = self.model.dim, self.horizon
+        weights = gamma_q[:, 0, ::m]
+        if not np.array_equal(np.kron(weights, np.eye(m)), gamma_q.reshape(h * m, h * m)):
+            raise AssertionError("the position rows of Γ are not c_t ⊗ I")
+        return frozen_array(weights)
+
+    @cached_property
     def stage_weight_blocks(self) -> tuple[FloatArray, FloatArray]:
         """(Q̄, R̄): blkdiag(Q, …, Q, P) over t = 1..H and blkdiag(R, …, R, 0) over s."""
         m, h = self.model.dim, self.horizon
@@ -436,7 +447,7 @@ def inequality_blocks(
 ) -> tuple[BlockRows, FloatArray, np.ndarray, np.ndarray]:
     """:func:`inequality_rows` with C compact: the polygon block once, then the rest."""
     h, nu, nv, d = structure.horizon, structure.nu, structure.nv, structure.members
-    gamma_q, _, phi_q, _ = structure._selectors
+    _, _, phi_q, _ = structure._selectors
     _, vel_free = structure._velocity_rows
     poly_rows, poly_upper, _ = structure._member_polygon_rows
     x0 = data.x0
@@ -448,7 +459,7 @@ def inequality_blocks(
     member_upper[:] = poly_upper
     member_upper[:, : vel_free.shape[0]] -= x0 @ vel_free.T  # (7d): v̄ minus Φx0's speed
     poly_kinds_all, poly_soft = structure._polygon_layout
-    grp = _coupling_groups(structure, data, free_q, gamma_q)
+    grp = _coupling_groups(structure, data, free_q)
     if grp is None:
         return (
             BlockRows(poly_rows, d, np.zeros((0, nv))),
@@ -550,27 +561,32 @@ def _group_rows(
     """
     n_groups, h = grp.const.shape
     r_hard, short = _relaxed_bounds(grp.r, grp.achieved, relaxed)
-    blocks = np.zeros((n_groups, h, d, nu))
+    flat_short = short.reshape(-1)
+    n_hard = n_groups * h
+    n_short = int(np.count_nonzero(flat_short))
+    # The soft rows repeat the short hard ones: one array for both, no copy of the rows.
+    out = np.zeros((n_hard + n_short, d * nu))
+    blocks = out[:n_hard].reshape(n_groups, h, d, nu)
     blocks[np.arange(n_groups), :, grp.members[:, 0]] = -grp.signs[:, 0, None, None] * grp.coeff
     at = grp.second
     if at.size:
         blocks[at, :, grp.members[at, 1]] = -grp.signs[at, 1, None, None] * grp.coeff[at]
-    rows = blocks.reshape(n_groups * h, d * nu)
     upper = (grp.const - r_hard).reshape(-1)
-    flat_short = short.reshape(-1)
-    if not flat_short.any():
-        return rows, upper, grp.row_kind, np.zeros(rows.shape[0], dtype=bool)
-    hard = np.zeros(rows.shape[0], dtype=bool)
+    if not n_short:
+        return out, upper, grp.row_kind, np.zeros(n_hard, dtype=bool)
+    out[n_hard:] = out[:n_hard][flat_short]
+    soft = np.zeros(n_hard + n_short, dtype=bool)
+    soft[n_hard:] = True
     return (
-        np.concatenate([rows, rows[flat_short]]),
+        out,
         np.concatenate([upper, (grp.const - grp.r)[short]]),
         np.concatenate([grp.row_kind, grp.row_kind[flat_short]]),
-        np.concatenate([hard, ~hard[flat_short]]),
+        soft,
     )
 
 
 def _coupling_groups(
-    structure: ProblemStructure, data: ProblemData, free_q: np.ndarray, gamma_q: np.ndarray
+    structure: ProblemStructure, data: ProblemData, free_q: np.ndarray
 ) -> _RowGroups | None:
     """(6)/(14) for every pair, then (16) for every obstacle and member, in one batch.
 
@@ -588,7 +604,9 @@ def _coupling_groups(
     diff = plan[layout.member] - points[layout.other]  # (G, H, m)
     free_diff = free_q[layout.member] - frees[layout.other]
     eta = _unit_rows(diff, fallback=free_diff)
-    coeff = np.matmul(eta[:, :, None, :], gamma_q)[:, :, 0]  # ηᵀ S_q Γ_t, (G, H, H·m)
+    # ηᵀ S_q Γ_t, (G, H, H·m): the position rows of Γ are c_t ⊗ I, so each is c_t ⊗ ηᵀ
+    weights = structure._position_weights
+    coeff = (weights[None, :, :, None] * eta[:, :, None, :]).reshape(eta.shape[0], eta.shape[1], -1)
     achieved = np.einsum("gtm,gtm->gt", eta, diff)
     const = np.einsum("gtm,gtm->gt", eta, free_diff)
     n_pairs = len(structure.pairs)

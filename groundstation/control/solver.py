@@ -178,14 +178,15 @@ def _rows_in_v(factor: LdpFactor, c: FloatArray | BlockRows, rows: np.ndarray) -
     r, nu = c.block.shape
     out = np.zeros((rows.size, factor.nv))
     in_block = rows < c.members * r
-    member, row = np.divmod(rows[in_block], r)
     at = np.flatnonzero(in_block)
     if at.size:
+        member, row = np.divmod(rows[at], r)
         # The polygon block is the same every step: its rows in v, per member, are kept.
         block_v = factor.block_rows(c.block)  # (members, r, nu)
-        out[at[:, None], member[:, None] * nu + np.arange(nu)] = block_v[member, row]
-    if not in_block.all():
-        out[~in_block] = factor.rows(c.dense[rows[~in_block] - c.members * r])
+        out.reshape(rows.size, c.members, nu)[at, member] = block_v[member, row]
+    if at.size < rows.size:
+        dense = ~in_block
+        out[dense] = factor.rows(c.dense[rows[dense] - c.members * r])
     return out
 
 
