@@ -558,6 +558,18 @@ class FlightRecords:
                 )
             )
         fig = self.figures
+        # A vehicle the station flew and still has a link to, but not down and disarmed
+        # when the landing's time ran out (a lost one lands on its own failsafe, and its
+        # loss is a problem already).
+        unlanded = tuple(
+            f"{vs.vehicle_id} had not landed and disarmed when the flight ended "
+            f"({'armed' if vs.armed else 'disarmed'}, {'landed' if vs.landed else 'in the air'})"
+            for v, vs in zip(self._fleet, vehicles, strict=True)
+            if v.took_off
+            and (vs.armed or not vs.landed)
+            and not v.lost_control
+            and not self._supervisor.lost(v.vid)
+        )
         return FlightSummary(
             mission=self.mission.settings.name,
             completed=completed,
@@ -578,7 +590,7 @@ class FlightRecords:
             log_path=str(self._log.path) if self._log is not None else "",
             log_error=self._log.error if self._log is not None else None,
             controller_processes=controller_processes,
-            problems=self.problems(flocked=flocked),
+            problems=self.problems(flocked=flocked) + unlanded,
         )
 
     def problems(self, *, flocked: bool) -> tuple[str, ...]:

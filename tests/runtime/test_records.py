@@ -95,7 +95,12 @@ def test_a_vehicle_up_that_never_flew_the_flock_is_a_problem_of_the_flight() -> 
         summary = r.records.summary(
             completed=True, reason="", flock_s=0.5, flocked=True, controller_processes=1
         )
-        assert summary.clean and summary.cycles == 5
+        # every vehicle flew the flock; a summary taken with them still up says so
+        assert summary.completed and summary.cycles == 5
+        assert summary.problems == tuple(
+            f"{vid} had not landed and disarmed when the flight ended (armed, in the air)"
+            for vid in ("v1", "v2", "v3", "v4")
+        )
         assert [v.flock_cycles for v in summary.vehicles] == [5, 5, 5, 5]
     finally:
         r.close()

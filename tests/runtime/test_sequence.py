@@ -66,6 +66,23 @@ def test_every_setpoint_of_the_mission_goes_through_the_choke_point() -> None:
         assert -limits.max_descent_mps <= sp.velocity_enu_mps[2] <= limits.max_climb_mps
 
 
+def test_a_vehicle_still_in_the_air_when_the_landing_time_runs_out_is_a_problem() -> None:
+    r = Rig.on_ground(four_vehicles())
+    r.vehicles["v2"].fail_commands["land"] = "no COMMAND_ACK"  # refuses every land
+    try:
+        summary = r.sequence.run()
+    finally:
+        r.close()
+    assert summary.completed  # every step ran ...
+    assert not summary.clean  # ... but not every vehicle came down
+    assert summary.problems == (
+        "v2 had not landed and disarmed when the flight ended (armed, in the air)",
+    )
+    v2 = next(v for v in summary.vehicles if v.vehicle_id == "v2")
+    assert v2.armed and not v2.landed
+    assert all(v.landed and not v.armed for v in summary.vehicles if v.vehicle_id != "v2")
+
+
 def test_a_vehicle_that_refuses_to_arm_aborts_the_mission_and_the_armed_ones_land() -> None:
     r = Rig.on_ground(four_vehicles())
     r.vehicles["v3"].fail_commands["arm"] = "PreArm: compass not calibrated"
