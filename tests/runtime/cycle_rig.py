@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import threading
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,10 +37,20 @@ AIRBORNE_Z = 0.2  # above this a vehicle counts as in the air (m)
 def four_vehicles(**reference: Any) -> Mission:
     """examples/sitl-4.toml (four vehicles 2.5 m apart, r_n 1.5 m), its reference
     replaced by ``reference`` if given."""
-    data = tomllib.loads((ROOT / "examples" / "sitl-4.toml").read_text())
+    data = four_vehicles_data()
     if reference:
         data["reference"] = reference
     return mission_from_mapping(data, "<test>")
+
+
+def four_vehicles_data(*, flock_s: float | None = None) -> dict[str, Any]:
+    """examples/sitl-4.toml as a mapping to edit; ``flock_s``: its flock step's length."""
+    data = tomllib.loads((ROOT / "examples" / "sitl-4.toml").read_text())
+    if flock_s is not None:
+        for step in data["sequence"]:
+            if step["action"] == "flock":
+                step["duration_s"] = flock_s
+    return data
 
 
 @dataclass
@@ -125,6 +136,24 @@ class Rig:
             sequence,
             lines,
         )
+
+    def measure_truth(self) -> None:
+        """Keep :attr:`min_separation_m` over every physics step from now on (for a
+        mission flown by :attr:`sequence`, whose cycles the rig does not step)."""
+        self.clock.watch(lambda _now: self._measure() or False)
+
+    def after_flocking(self, delay_s: float, fault: Callable[[], object]) -> None:
+        """Call ``fault()`` ``delay_s`` into the flocking step (on the station thread,
+        between two physics steps)."""
+
+        def due(now: float) -> bool:
+            start = self.cycle.flock_start_s
+            if start is None or now < start + delay_s:
+                return False
+            fault()
+            return True
+
+        self.clock.watch(due)
 
     @property
     def period_s(self) -> float:

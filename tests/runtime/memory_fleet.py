@@ -5,12 +5,14 @@
 - :class:`MemoryVehicle`: a :class:`~bridges.base.VehicleBridge` over a double
   integrator (3) in the world ENU frame with the velocity loop of a multicopter
   autopilot (a = u_ff + (v_target − v)/τ), a dead time between a setpoint and its effect,
-  takeoff, HOLD, LAND and kill, and faults a test switches on (poses that stop coming, a
-  command that fails).
+  takeoff (ArduCopter's, or PX4's that ends short of the height in AUTO.LOITER), HOLD,
+  LAND, kill and ArduCopter's GUID_TIMEOUT, and faults a test switches on (poses that
+  stop coming, a command that fails, a cut link, a drained battery, a push, a mode
+  another ground station switches it to).
 - :class:`SyncDmpc`: the flock controller (the cycle's ``FlockStepper``) as Algorithm 1
   run synchronously on the calling thread (:class:`~groundstation.control.dmpc.
   DmpcController`), so a step takes no simulated time and its outcome does not depend on
-  how loaded the machine is; a vehicle's controller can be made to fail.
+  how loaded the machine is; a vehicle's controller can be made to fail or to be late.
 - :class:`InlineExecutor`: runs a vehicle's commands at once on the calling thread, so
   their outcome events are there at the cycle's next look.
 """
@@ -18,6 +20,7 @@
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import threading
 from collections import deque
 from collections.abc import Callable, Collection, Mapping, Sequence
@@ -54,6 +57,14 @@ LAND_SPEED_MPS = 0.5
 TAKEOFF_SPEED_MPS = 1.0
 
 
+GUIDED_TIMEOUT_S = 3.0
+"""ArduCopter's GUID_TIMEOUT (the simulator's default): a velocity target older than
+this becomes zero, so a vehicle that hears no setpoint brakes and hovers."""
+
+PX4_TAKEOFF_ACCEPT_M = 0.6
+"""How far short of its height PX4 calls its takeoff done (sim/mavlink_vehicle.py's)."""
+
+
 class SimClock:
     """Station time that moves only when :meth:`advance` is called."""
 
@@ -61,6 +72,12 @@ class SimClock:
         self._now = start_s
         self._lock = threading.Lock()
         self._bodies: list[MemoryVehicle] = []
+        self._watchers: list[Callable[[float], bool]] = []
+
+    def watch(self, fn: Callable[[float], bool]) -> None:
+        """Call ``fn(now)`` after every physics step until it returns True (a fault a
+        test injects at a moment of the flight, on the thread that moves the clock)."""
+        self._watchers.append(fn)
 
     def __call__(self) -> float:
         with self._lock:
@@ -81,6 +98,7 @@ class SimClock:
                 now = self._now
             for body in self._bodies:
                 body.integrate(h, now)
+            self._watchers = [fn for fn in self._watchers if not fn(now)]
             remaining -= h
 
 
@@ -93,6 +111,8 @@ class MemoryVehicle:
         start_enu_m: (3,) where it is at the start.
         airborne: Start in the air: armed, in GUIDED, at ``start_enu_m``.
         response_delay_s: Dead time from a setpoint's arrival to its effect.
+        px4: Take off as PX4 does: in AUTO.TAKEOFF (``taking_off``), ended
+            :data:`PX4_TAKEOFF_ACCEPT_M` short of the height in AUTO.LOITER (HOLD).
     """
 
     def __init__(
@@ -103,6 +123,7 @@ class MemoryVehicle:
         *,
         airborne: bool = False,
         response_delay_s: float = 0.0,
+        px4: bool = False,
     ) -> None:
         self.vehicle_id = vehicle_id
         self._clock = clock
@@ -124,13 +145,46 @@ class MemoryVehicle:
         """A fault: command name → the reason it times out with."""
         self.commands: list[str] = []
         """Every command the vehicle took, in order."""
+        self.battery_fraction: float | None = None
+        """The charge left (None: the vehicle reports none); a test drains it."""
+        self.push_enu_mps2 = np.zeros(3)
+        """A fault: a disturbance added after the autopilot's control (wind, a push)."""
+        self.link_up = True
+        """False: the link is cut, nothing passes either way (see :meth:`cut_link`)."""
+        self.mode_name: str | None = None
+        """The autopilot's own name of its mode, where it is not the station's word."""
+        self.px4 = px4
+        self.taking_off = False
+        self._heard_s = clock()
+        self._last_setpoint_s: float | None = None
         self._pose: Pose | None = None
         self._publish(clock())
+        self._heard = self._telemetry()
         clock.attach(self)
+
+    # ------------------------------------------------------------------ faults
+
+    def cut_link(self) -> None:
+        """Cut the link: no telemetry, setpoint or command passes (the station's table
+        keeps what it heard last) until :meth:`restore_link`."""
+        with self._lock:
+            self.link_up = False
+
+    def restore_link(self) -> None:
+        with self._lock:
+            self.link_up = True
+
+    def switch_mode(self, mode: FlightMode, name: str) -> None:
+        """Another ground station (or a pilot) puts it in ``mode``, ``name`` in its
+        autopilot's words."""
+        with self._lock:
+            self.mode, self.mode_name = mode, name
 
     # ------------------------------------------------------------------ the bridge
 
     def _command(self, name: str) -> None:
+        if not self.link_up:
+            raise CommandTimeout(self.vehicle_id, "no link")
         self.commands.append(name)
         reason = self.fail_commands.get(name)
         if reason is not None:
@@ -147,7 +201,7 @@ class MemoryVehicle:
     def set_mode(self, mode: FlightMode, timeout_s: float) -> None:
         with self._lock:
             self._command(f"mode {mode.value}")
-            self.mode = mode
+            self.mode, self.mode_name = mode, None
 
     def arm(self, timeout_s: float) -> None:
         with self._lock:
@@ -159,11 +213,15 @@ class MemoryVehicle:
             self._command("takeoff")
             self._takeoff_z = self.position_enu_m[2] + altitude_m
             self.landed = False
+            if self.px4:
+                self.taking_off = True
+                self.mode, self.mode_name = FlightMode.OTHER, "AUTO.TAKEOFF"
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
         with self._lock:
-            self._sent.append((self._clock(), setpoint))
             self.setpoints_sent += 1
+            if self.link_up:
+                self._sent.append((self._clock(), setpoint))
 
     def stop_setpoints(self) -> None:
         with self._lock:
@@ -172,7 +230,7 @@ class MemoryVehicle:
     def land(self, timeout_s: float) -> None:
         with self._lock:
             self._command("land")
-            self.mode = FlightMode.LAND
+            self.mode, self.mode_name = FlightMode.LAND, None
             self._takeoff_z = None
             self._sent.clear()
             self._active = None
@@ -190,23 +248,33 @@ class MemoryVehicle:
 
     def telemetry(self) -> Telemetry:
         with self._lock:
-            return Telemetry(
-                vehicle_id=self.vehicle_id,
-                pose=self._pose,
-                mode=self.mode,
-                mode_name=self.mode.value.upper(),
-                armed=self.armed,
-                landed=self.landed,
-                ready=True,
-                battery_fraction=None,
-                battery_voltage_v=None,
-                last_heartbeat_s=self._clock(),
-                link_ok=self.connected,
-                setpoints_sent=self.setpoints_sent,
-                max_setpoint_gap_s=0.0,
-                time_s=self._clock(),
-                ekf_origin=DEFAULT_WORLD_ORIGIN,
-            )
+            if self.link_up:
+                self._heard = self._telemetry()
+                return self._heard
+            # A bridge that no longer hears its vehicle: what it heard last, the link down.
+            return dataclasses.replace(self._heard, link_ok=False, time_s=self._clock())
+
+    def _telemetry(self) -> Telemetry:
+        """What the vehicle reports now (lock held)."""
+        now = self._clock()
+        return Telemetry(
+            vehicle_id=self.vehicle_id,
+            pose=self._pose,
+            mode=self.mode,
+            mode_name=self.mode_name or self.mode.value.upper(),
+            armed=self.armed,
+            landed=self.landed,
+            ready=True,
+            battery_fraction=self.battery_fraction,
+            battery_voltage_v=None,
+            last_heartbeat_s=now,
+            link_ok=self.connected,
+            setpoints_sent=self.setpoints_sent,
+            max_setpoint_gap_s=0.0,
+            time_s=now,
+            taking_off=self.taking_off,
+            ekf_origin=DEFAULT_WORLD_ORIGIN,
+        )
 
     def close(self) -> None:
         pass
@@ -219,8 +287,21 @@ class MemoryVehicle:
         with self._lock:
             while self._sent and self._sent[0][0] <= now - self._delay_s:
                 self._active = self._sent.popleft()[1]
-                self._takeoff_z = None  # the station flies it from its first setpoint
+                self._last_setpoint_s = now
+                if not self.taking_off:
+                    self._takeoff_z = None  # the station flies it from its first setpoint
+            if self._last_setpoint_s is not None and now - self._last_setpoint_s > GUIDED_TIMEOUT_S:
+                self._active = None  # GUID_TIMEOUT: the old target is dropped; it brakes
+            climbing = self.taking_off and self._takeoff_z is not None
+            if climbing and self._takeoff_z - self.position_enu_m[2] <= PX4_TAKEOFF_ACCEPT_M:
+                # PX4 calls it done short of the height and loiters there.
+                self.taking_off, self._takeoff_z = False, None
+                self.mode, self.mode_name = FlightMode.HOLD, "AUTO.LOITER"
             accel = self._accel()
+            if self.mode not in (FlightMode.HOLD, FlightMode.LAND):
+                # LOITER and LAND hold position against a steady disturbance (the
+                # loiter controller's integrator); a velocity target does not.
+                accel = accel + self.push_enu_mps2
             if self.armed and not self.landed:
                 self.position_enu_m += h * self.velocity_enu_mps + 0.5 * h * h * accel
                 self.velocity_enu_mps += h * accel
@@ -236,7 +317,8 @@ class MemoryVehicle:
         """The autopilot's acceleration command now (lock held)."""
         target = np.zeros(3)
         ff = np.zeros(3)
-        if self._takeoff_z is not None:  # climbs to the height, then holds it
+        if self._takeoff_z is not None and self.mode is not FlightMode.LAND:
+            # climbs to the height, then holds it
             error = self._takeoff_z - self.position_enu_m[2]
             target[2] = np.clip(2.0 * error, -TAKEOFF_SPEED_MPS, TAKEOFF_SPEED_MPS)
         elif self.mode is FlightMode.LAND:
@@ -261,7 +343,8 @@ def memory_fleet(
     mission: Mission, clock: SimClock, *, airborne_m: float | None = None
 ) -> dict[str, MemoryVehicle]:
     """A memory vehicle for each of the mission's, at its ``start_m``; ``airborne_m``:
-    already flying at that height (armed, GUIDED), with the mission's response delays."""
+    already flying at that height (armed, GUIDED), with the mission's response delays
+    (and PX4's takeoff for a vehicle whose ``autopilot`` is ``"px4"``)."""
     return {
         spec.vehicle_id: MemoryVehicle(
             spec.vehicle_id,
@@ -269,6 +352,7 @@ def memory_fleet(
             np.array([*spec.start_enu_m, airborne_m or 0.0]),
             airborne=airborne_m is not None,
             response_delay_s=spec.response_delay_s,
+            px4=spec.autopilot == "px4",
         )
         for spec in mission.vehicles
     }
@@ -279,7 +363,9 @@ class SyncDmpc:
 
     A step over another set of vehicles than the last starts their local controllers
     afresh (as the station's reset at every flocking step does). Vehicles in
-    :attr:`failing` report an error instead of a result, as a worker that raised does.
+    :attr:`failing` report an error instead of a result, as a worker that raised does;
+    those in :attr:`late` take part in the step but their results come after its
+    deadline (the step reports them late, as a stalled worker's).
 
     Args:
         flock: Model, limits and radii.
@@ -294,6 +380,7 @@ class SyncDmpc:
         self._members: tuple[int, ...] = ()
         self._dmpc: DmpcController | None = None
         self.failing: set[int] = set()
+        self.late: set[int] = set()
         self.steps = 0
 
     def reset(self) -> None:
@@ -325,7 +412,9 @@ class SyncDmpc:
         m = self._flock.dim
         x = np.array([states[i] for i in members])
         out = self._dmpc.step(FlockState(x[:, :m], x[:, m:]), reference, obstacles)
-        results = dict(zip(members, self._dmpc.last_results, strict=True))
+        computed = dict(zip(members, self._dmpc.last_results, strict=True))
+        late = tuple(i for i in members if i in self.late)
+        results = {i: r for i, r in computed.items() if i not in self.late}
         for i, r in results.items():
             report(WorkerResult(i, self.steps, r, out.stats.iterations, None, deadline_s))
         return FlockStepResult(
@@ -333,12 +422,12 @@ class SyncDmpc:
             fallback={i: r.fallback for i, r in results.items()},
             infeasible=out.stats.infeasible,
             errors={i: "RuntimeError: injected" for i in failed},
-            late=(),
+            late=late,
             iterations=out.stats.iterations,
             residual=out.stats.residual,
             compute_ms=out.stats.compute_ms,
             solver_ms=out.stats.solver_ms,
-            vehicle_iterations={i: out.stats.iterations for i in members},
+            vehicle_iterations={i: out.stats.iterations for i in results},
             results=results,
             separation_bound_m=out.stats.separation_bound_m,
         )
