@@ -9,8 +9,10 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -158,6 +160,15 @@ def _read_exactly(sock: socket.socket, n: int, timeout_s: float = 5.0) -> bytes:
     return out
 
 
+def _wait_until(cond: Callable[[], bool], bound_s: float = 30.0) -> None:
+    """Until ``cond()`` holds (the relay posts no event); the bound only keeps a broken
+    run from hanging."""
+    deadline = time.monotonic() + bound_s
+    while not cond():
+        assert time.monotonic() < deadline, "never happened"
+        threading.Event().wait(0.01)
+
+
 def _nothing_arrives(sock: socket.socket, within_s: float = 0.3) -> bool:
     sock.settimeout(within_s)
     try:
@@ -191,9 +202,7 @@ def test_a_relay_passes_both_ways_cuts_both_ways_and_takes_a_new_station() -> No
         assert (stats.dropped_bytes, stats.to_vehicle_bytes, stats.to_station_bytes) == (8, 6, 4)
         # a second station replaces the first (a new flight on a fleet that stayed up)
         second = socket.create_connection(("127.0.0.1", port))
-        deadline = time.monotonic() + 5.0
-        while hub.stats()["v1"].station_connections < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        _wait_until(lambda: hub.stats()["v1"].station_connections == 2)
         vehicle.sendall(b"hello")
         assert _read_exactly(second, 5) == b"hello"
         assert _nothing_arrives(station)  # closed by the relay

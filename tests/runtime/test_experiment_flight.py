@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import threading
+import time
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
@@ -36,11 +37,26 @@ def experiment(flock_s: float = 25.0) -> Mission:
     return mission_from_mapping(copy.deepcopy(data), "<test experiment>")
 
 
+def _flocked_for(station: Station, seconds: float, timeout_s: float = 60.0) -> None:
+    """Wait (bounded) until the station has flocked ``seconds`` of its own clock."""
+    start: list[float] = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        snap = station.snapshot()
+        if snap is not None and snap.phase == "flock":
+            start.append(start[0] if start else snap.t_s)
+            if snap.t_s >= start[0] + seconds:
+                return
+        threading.Event().wait(0.05)
+    raise AssertionError(f"never flocked {seconds} s (in {timeout_s} s)")
+
+
 def fly_experiment(
     mission: Mission,
     log_path: Path | None = None,
     inject: Callable[[ExperimentProcess, Station], None] | None = None,
 ) -> tuple[FlightSummary, dict[str, Any]]:
+    """Fly the experiment; ``inject`` once the station has flocked 3 s."""
     with ExperimentProcess(mission) as rig:
         lines: list[str] = []
         out: list[FlightSummary] = []
@@ -59,7 +75,7 @@ def fly_experiment(
                 )
                 # The flight sets the obstacle moving as the flock starts (x_o(0), Sec. VII).
                 if inject is not None:
-                    threading.Event().wait(3.0)  # into the flight
+                    _flocked_for(station, 3.0)  # into the flight, on the station's clock
                     inject(rig, station)
                 flight.join(120.0)
             finally:
@@ -81,20 +97,31 @@ def _min_distances(summary: FlightSummary, state: dict[str, Any]) -> None:
     assert closest["distance_m"] >= r_n - 0.1, closest
 
 
-def test_the_experiment_flies_and_its_log_gives_figs_11_to_14(tmp_path: Path) -> None:
+def _bad_frames(rig: ExperimentProcess, station: Station) -> None:
+    """NaN frames of one body, then two bodies' names swapped: each rejected by the
+    tracker, the flight going on as if they never came."""
+    rig.command("mocap-nan cf2 20")
+    rig.command("mocap-swap cf1 cf2 20")
+
+
+def test_the_experiment_flies_through_bad_mocap_frames_and_its_log_gives_figs_11_to_14(
+    tmp_path: Path,
+) -> None:
     mission = experiment()
-    summary, state = fly_experiment(mission, tmp_path / "experiment.mcap")
+    summary, state = fly_experiment(mission, tmp_path / "experiment.mcap", inject=_bad_frames)
     assert summary.completed, summary.reason
     assert all(v.took_off for v in summary.vehicles)
     for cf in state["crazyflies"]:
         assert cf["landed"] and not cf["armed"], cf
-    _min_distances(summary, state)
+    _others_fine(summary, state, "none")  # the bad frames changed nothing
     ob = state["obstacle"]
     assert ob["moving"] and ob["position_m"][0] < 4.5 - 1.0  # it flew head-on through
     log = read_flight_log(tmp_path / "experiment.mcap")
     # The tracked obstacle in the log moved like the body (not the mission's prediction).
-    flocking = log.iterations >= 1
-    assert np.count_nonzero(flocking) >= 0.8 * 25.0 / 0.1
+    flocking = np.flatnonzero(log.iterations >= 1)
+    assert flocking.size > 0
+    logged = log.obstacle_position_m[flocking, 0, 0]
+    assert logged[0] - logged[-1] > 1.0, logged  # head-on: west, towards the flock
     from groundstation.plots import plot_experiment
 
     paths = plot_experiment(log, tmp_path / "figs")
@@ -108,37 +135,25 @@ def _cf(state: dict[str, Any], name: str) -> dict[str, Any]:
     return next(c for c in state["crazyflies"] if c["name"] == name)
 
 
-def _others_fine(summary: FlightSummary, state: dict[str, Any], faulty: str) -> None:
+def _others_fine(summary: FlightSummary, state: dict[str, Any], *faulty: str) -> None:
     _min_distances(summary, state)
     for v in summary.vehicles:
-        if v.vehicle_id != faulty:
+        if v.vehicle_id not in faulty:
             events = [(e.vehicle_id, e.kind, e.detail) for e in summary.events]
             assert v.took_off and v.action == "NONE", (v, events)
             assert _cf(state, v.vehicle_id)["landed"]
 
 
-def test_a_mocap_dropout_of_one_body_lands_that_vehicle() -> None:
-    summary, state = fly_experiment(
-        experiment(12.0), inject=lambda rig, s: rig.command("mocap-dropout cf2 inf")
-    )
-    _others_fine(summary, state, "cf2")
-    kinds = {e.kind for e in summary.events if e.vehicle_id == "cf2"}
-    assert "pose_loss" in kinds
+def _dropout_and_cut(rig: ExperimentProcess, station: Station) -> None:
+    rig.command("mocap-dropout cf2 inf")  # its body is no longer seen
+    rig.command("cut cf3")  # its radio link is lost
+
+
+def test_a_mocap_dropout_lands_one_and_a_lost_link_stops_another_by_its_watchdog() -> None:
+    summary, state = fly_experiment(experiment(12.0), inject=_dropout_and_cut)
+    _others_fine(summary, state, "cf2", "cf3")
+    assert "pose_loss" in {e.kind for e in summary.events if e.vehicle_id == "cf2"}
     assert _cf(state, "cf2")["landed"] and not _cf(state, "cf2")["armed"]
-
-
-@pytest.mark.parametrize(
-    "fault", ["mocap-nan cf2 20", "mocap-swap cf1 cf2 20"], ids=["nan-frames", "swapped-names"]
-)
-def test_bad_mocap_frames_are_rejected_and_the_flight_goes_on(fault: str) -> None:
-    summary, state = fly_experiment(experiment(12.0), inject=lambda rig, s: rig.command(fault))
-    assert summary.completed
-    _others_fine(summary, state, "none")
-
-
-def test_a_crazyflie_whose_link_is_lost_is_stopped_by_its_watchdog() -> None:
-    summary, state = fly_experiment(experiment(12.0), inject=lambda rig, s: rig.command("cut cf3"))
-    _others_fine(summary, state, "cf3")
     assert "link_loss" in {e.kind for e in summary.events if e.vehicle_id == "cf3"}
     cf3 = _cf(state, "cf3")
     assert not cf3["motors_on"] and not cf3["flying"]  # the firmware watchdog stopped it

@@ -12,8 +12,12 @@ from groundstation.runtime.sitl import SitlError, SitlProcess
 from tests.runtime.conftest import make_mission, mission_data
 
 
-def test_a_flight_assembled_with_its_simulators_flies_and_closes_them(tmp_path: Path) -> None:
-    mission = make_mission(mission_data("sitl-4.toml", flock_s=2.0))
+def test_a_flight_assembled_with_its_simulators_runs_its_mission_and_closes_them(tmp_path: Path) -> None:
+    data = mission_data("sitl-4.toml")
+    # Connected and checked over their UDP links is what the assembly is for; taking off,
+    # flocking and landing are flown by tests/runtime/test_sitl_flights.py.
+    data["sequence"] = [{"action": "connect"}, {"action": "prearm"}]
+    mission = make_mission(data)
     lines: list[str] = []
     said: list[str] = []
     log = tmp_path / "flight.mcap"
