@@ -12,7 +12,9 @@ from groundstation.runtime.sitl import SitlError, SitlProcess
 from tests.runtime.conftest import make_mission, mission_data
 
 
-def test_a_flight_assembled_with_its_simulators_runs_its_mission_and_closes_them(tmp_path: Path) -> None:
+def test_a_flight_assembled_with_its_simulators_runs_its_mission_and_closes_them(
+    tmp_path: Path,
+) -> None:
     data = mission_data("sitl-4.toml")
     # Connected and checked over their UDP links is what the assembly is for; taking off,
     # flocking and landing are flown by tests/runtime/test_sitl_flights.py.
