@@ -19,7 +19,14 @@ import pytest
 from tests.runtime.conftest import fly, make_mission, mission_data, sitl
 from tests.runtime.test_experiment_flight import _min_distances, experiment, fly_experiment
 
-pytestmark = [pytest.mark.slow, pytest.mark.cpu_hog]  # runs alone: tests/conftest.py
+# Runs alone (tests/conftest.py): the module's tests on one xdist worker, one after another,
+# behind one exclusive lock.
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.cpu_hog,
+    pytest.mark.xdist_group("cpu_hog"),
+    pytest.mark.usefixtures("cpus_alone"),
+]
 
 _HOG = "import time\nend = time.monotonic() + 300.0\nwhile time.monotonic() < end:\n    pass\n"
 
