@@ -81,9 +81,15 @@ class Rig:
 
     @classmethod
     def on_ground(
-        cls, mission: Mission, log: Any = None, *, airborne_m: float | None = None
+        cls,
+        mission: Mission,
+        log: Any = None,
+        *,
+        airborne_m: float | None = None,
+        interactive: bool = False,
     ) -> Rig:
-        """On the ground at their starts, idle: for the mission sequence to fly."""
+        """On the ground at their starts, idle: for the mission sequence to fly
+        (``interactive``: waiting for the operator's ``proceed`` before every step)."""
         clock = SimClock()
         vehicles = memory_fleet(mission, clock, airborne_m=airborne_m)
         fleet = Fleet(mission, vehicles, executor=lambda _vid: InlineExecutor())
@@ -122,6 +128,7 @@ class Rig:
             clock=clock,
             stop=cycle.stop,
             wait=clock.advance,
+            interactive=interactive,
         )
         return cls(
             mission,
