@@ -24,7 +24,9 @@ pytestmark = pytest.mark.slow
 STARTS = [(0.0, 0.0), (9.08, 0.0), (18.16, 0.0)]  # the issue's three ArduCopters
 
 
-def _three_in_a_row(flock_s: float = 3.0) -> dict[str, Any]:
+def _three_in_a_row(flock_s: float = 1.0) -> dict[str, Any]:
+    """Three vehicles 9.08 m apart, flocking ten control periods: long enough for the
+    station to steer them in its world frame, which is what these flights are about."""
     data = mission_data("sitl-4.toml", flock_s=flock_s)
     data["vehicles"] = data["vehicles"][:3]
     for vehicle, start in zip(data["vehicles"], STARTS, strict=True):
@@ -57,7 +59,7 @@ def test_vehicles_nine_metres_apart_each_about_its_own_origin_fly_nine_metres_ap
         station, summary = fly(mission, tmp_path / "flight.mcap")
         state = proc.state()["vehicles"]
     assert summary.completed, summary.reason
-    assert all(v.took_off for v in summary.vehicles)
+    assert all(v.took_off and v.flock_cycles > 0 for v in summary.vehicles)
     # Three frames: each vehicle's EKF origin is its own home, or the old one.
     origins = [geodetic_to_enu(_place(v), DEFAULT_WORLD_ORIGIN) for v in state]
     np.testing.assert_allclose(origins[0], [0.0, 0.0, 0.0], atol=0.02)
@@ -82,6 +84,7 @@ def test_a_mission_with_a_geodetic_origin_flies_where_it_says(tmp_path: Path) ->
         station, summary = fly(mission, tmp_path / "flight.mcap")
         state = proc.state()["vehicles"]
     assert summary.completed, summary.reason
+    assert all(v.took_off and v.flock_cycles > 0 for v in summary.vehicles)
     assert station.world_origin == origin
     for vehicle, start in zip(state, STARTS, strict=True):
         # Its own origin at its home, or the world's if the station shared it first.
