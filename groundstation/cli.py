@@ -29,8 +29,11 @@ from groundstation.errors import GroundStationError
 
 if TYPE_CHECKING:
     from groundstation.control.gap import CostGap
+    from groundstation.control.guarantee import Guarantees
     from groundstation.control.types import StepRecord
+    from groundstation.missions import Mission
     from groundstation.runtime.station import FlightSummary
+    from groundstation.safety.preflight import ParameterRule
     from sim.runner import RunResult
 
 
@@ -394,6 +397,120 @@ def flight_table(summary: FlightSummary) -> Table:
     return table
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    """Validate a mission without flying it: what it flies, and what holds for its numbers."""
+    from groundstation.control.guarantee import guarantees
+    from groundstation.missions import resolve_mission
+
+    mission = resolve_mission(args.mission)  # a ConfigError names the file and the key
+    out = _console()
+    warnings = paper_warnings(mission.flock, mission.admm)
+    for w in warnings:
+        _console(stderr=True).print(f"[yellow]warning:[/yellow] {escape(w)}")
+    out.print(check_table(mission, guarantees(mission.flock, mission.admm)))
+    out.print(
+        escape(
+            f"mission {mission.settings.name}: valid"
+            + (f" ({len(warnings)} warning{'s' if len(warnings) > 1 else ''})" if warnings else "")
+            + "; nothing was connected or flown"
+        )
+    )
+    return 0
+
+
+def check_table(mission: Mission, g: Guarantees) -> Table:
+    """What ``groundstation check`` reports of a valid mission."""
+    f, fence = mission.flock, mission.fence
+    table = Table(title=escape(f"mission {mission.settings.name} ({mission.source})"))
+    table.add_column("")
+    table.add_column("")
+
+    def yes(ok: bool) -> str:
+        return "holds" if ok else "[bold red]does not hold[/bold red]"
+
+    kinds = sorted(
+        {
+            f"{v.bridge}/{v.autopilot}" if v.bridge == "mavlink" else v.bridge
+            for v in mission.vehicles
+        }
+    )
+    table.add_row("vehicles", escape(f"{len(mission.vehicles)} ({', '.join(kinds)})"))
+    for v in mission.vehicles:
+        x, y = (float(c) for c in v.start_enu_m)
+        table.add_row(escape(f"  {v.vehicle_id}"), escape(f"{v.address}, start ({x:g}, {y:g}) m"))
+    steps = []
+    for step in mission.sequence:
+        if step.action == "takeoff" and step.altitude_m is not None:
+            steps.append(f"takeoff {step.altitude_m:g} m")
+        elif step.action == "flock" and step.duration_s is not None:
+            steps.append(f"flock {step.duration_s:g} s")
+        else:
+            steps.append(step.action)
+    table.add_row("sequence", escape(" → ".join(steps)))
+    table.add_row(
+        "flock",
+        escape(
+            f"H {f.horizon}, T_s {f.sample_time_s:g} s, v̄ {f.max_speed_mps:g} m/s, "
+            f"ū {f.max_accel_mps2:g} m/s², r_n {f.r_sep_m:g} m, r_c {f.r_comm_m:g} m"
+        ),
+    )
+    table.add_row("separation floor r_n − α", f"{f.r_sep_m - g.alpha_m:.3f} m")
+    table.add_row(
+        "Lemma 1 (13)",
+        yes(g.lemma1_holds)
+        + escape(
+            f": η1 + η2 = {g.eta1_mps2 + g.eta2_mps2:.3f} against ū {f.max_accel_mps2:g} m/s²"
+        ),
+    )
+    table.add_row(
+        "Assumption 2",
+        yes(g.assumption2_holds)
+        + escape(
+            f": r_c {g.r_comm_m:g} m against 2(H+1)T_s v̄ + r_n = {g.assumption2_range_m:.2f} m"
+        ),
+    )
+    table.add_row(
+        "safety filter",
+        escape(f"on: keeps r_n between executed steps (range {g.safety_range_m:.2f} m)")
+        if g.safety_filter
+        else "off (the paper's controller alone: floor r_n − α)",
+    )
+    if fence is None:
+        table.add_row("geofence", "none")
+    else:
+        lo, hi = fence.polygon_enu_m.min(axis=0), fence.polygon_enu_m.max(axis=0)
+        table.add_row(
+            "geofence",
+            escape(
+                f"{len(fence.polygon_enu_m)} corners within x {lo[0]:g}..{hi[0]:g} m, "
+                f"y {lo[1]:g}..{hi[1]:g} m; "
+                f"altitude {fence.altitude_min_m:g}..{fence.altitude_max_m:g} m"
+            ),
+        )
+    for autopilot in ("ardupilot", "px4"):
+        rules = mission.parameters.for_autopilot(autopilot)
+        if rules and any(
+            v.autopilot == autopilot for v in mission.vehicles if v.bridge == "mavlink"
+        ):
+            table.add_row(
+                escape(f"parameters ({autopilot})"),
+                escape(", ".join(_rule_text(r) for r in rules)),
+            )
+    return table
+
+
+def _rule_text(rule: ParameterRule) -> str:
+    if rule.equals is not None:
+        return f"{rule.name} = {rule.equals:g}"
+    if rule.one_of:
+        return f"{rule.name} one of {', '.join(f'{x:g}' for x in rule.one_of)}"
+    if rule.minimum is not None and rule.maximum is not None:
+        return f"{rule.name} in {rule.minimum:g}..{rule.maximum:g}"
+    if rule.minimum is not None:
+        return f"{rule.name} >= {rule.minimum:g}"
+    return f"{rule.name} <= {rule.maximum:g}"
+
+
 def _cmd_sitl(args: argparse.Namespace) -> int:
     from sim.sitl import run
 
@@ -560,6 +677,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sitl_arguments(p)
     p.add_argument("--log", type=Path, default=None, help="write the flight as an MCAP file")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser(
+        "check",
+        help="validate a mission without flying it: what it flies, what holds for its numbers",
+        epilog="exit status: 0 valid; 2 a mistake in the mission (the error names the file "
+        "and the key)",
+    )
+    p.add_argument("mission", help="mission TOML file or built-in mission name")
+    p.set_defaults(func=_cmd_check)
 
     from sim.sitl_cli import DESCRIPTION as sitl_description
     from sim.sitl_cli import add_arguments as add_sitl_simulator_arguments

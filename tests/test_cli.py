@@ -232,3 +232,27 @@ def test_a_flight_without_control_cycles_shows_no_nan_or_inf() -> None:
     assert "nan" not in text and "inf" not in text.replace("interlock", "")
     assert "0 cycles" in text and "dmpc step: none" in text
     assert "no two vehicles flew together (floor 1.40)" in text
+
+
+def test_check_validates_a_mission_without_flying_it(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["check", "examples/px4-3.toml"]) == 0
+    out = capsys.readouterr().out
+    assert "mission px4-3: valid" in out and "nothing was connected or flown" in out
+    assert "2.900 m" in out  # r_n − α = 3.0 − 0.1
+    assert "MPC_XY_VEL_I_ACC in 1.6..2.4" in out  # what pre-arm will require
+    assert "connect → prearm → arm → takeoff 3 m → flock 30 s" in " ".join(out.split())
+
+
+def test_check_refuses_a_bad_mission_naming_the_file_and_the_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "bad.toml"
+    text = (Path(__file__).resolve().parents[1] / "examples" / "sitl-4.toml").read_text()
+    path.write_text(text.replace("max_speed_mps = 0.9", "max_speed_mps = -0.9", 1))
+    assert "max_speed_mps = -0.9" in path.read_text()
+    assert main(["check", str(path)]) == 2
+    captured = capsys.readouterr()
+    assert str(path) in captured.err and "flock.max_speed_mps" in captured.err
+    assert "Traceback" not in captured.err + captured.out
