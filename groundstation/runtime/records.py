@@ -208,6 +208,7 @@ class CycleFacts:
         reference: The reference then.
         obstacles: The mission obstacles then.
         step: The last DMPC step (None before the first).
+        stats: That step's figures (:func:`step_stats`), built once for both.
         control: Whether the cycle stepped the flock controller.
     """
 
@@ -222,6 +223,7 @@ class CycleFacts:
     reference: Reference
     obstacles: tuple[Obstacle, ...]
     step: FlockStepResult | None
+    stats: ControlStats
     control: bool
 
 
@@ -380,6 +382,7 @@ class FlightRecords:
             reference=reference,
             obstacles=obstacles,
             step=self.last_step,
+            stats=step_stats(self.last_step, self.mission.admm.epsilon),
             control=control,
         )
 
@@ -400,7 +403,8 @@ class FlightRecords:
         self._log.event(TOPIC_VEHICLES, {"t": t, "vehicles": vehicles}, t)
         step = facts.step if facts.control else None
         inputs = np.array([v.last_input for v in self._fleet], dtype=float).reshape(-1, 2)
-        stats = step_stats(step, self.mission.admm.epsilon)
+        # a cycle that did not step the flock logs no step's figures
+        stats = facts.stats if facts.control else step_stats(None, self.mission.admm.epsilon)
         changed, kept, relaxed = stats.filtered - stats.kept, stats.kept, stats.relaxed
         mask = np.array([bool(step and step.fallback.get(v.index, False)) for v in self._fleet])
         self._log.step(
@@ -475,7 +479,7 @@ class FlightRecords:
         err = math.nan
         if flocking_states:
             err = tracking_error(np.array(flocking_states), ref.stacked(), q_weights(flock))
-        stats = step_stats(facts.step, self.mission.admm.epsilon)
+        stats = facts.stats
         flocking = {i for i, status in enumerate(facts.statuses) if status == Status.FLOCKING}
         edges: tuple[tuple[int, int], ...] = ()
         if flocking and all(vehicles[i].position_enu_m is not None for i in flocking):

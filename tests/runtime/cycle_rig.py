@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from bridges.base import Setpoint
 from groundstation.control.guarantee import guarantees
 from groundstation.missions import Mission, mission_from_mapping
 from groundstation.runtime.cycle import ControlCycle
@@ -143,6 +144,19 @@ class Rig:
             sequence,
             lines,
         )
+
+    def record_setpoints(self) -> list[Setpoint]:
+        """Every setpoint the station hands any vehicle from now on, in order."""
+        sent: list[Setpoint] = []
+        for bridge in self.vehicles.values():
+            original = bridge.send_setpoint
+
+            def record(setpoint: Setpoint, original: Any = original) -> None:
+                sent.append(setpoint)
+                original(setpoint)
+
+            bridge.send_setpoint = record  # type: ignore[method-assign]
+        return sent
 
     def measure_truth(self) -> None:
         """Keep :attr:`min_separation_m` over every physics step from now on (for a

@@ -165,15 +165,7 @@ def test_a_stop_request_ends_the_cycles_but_not_a_landing(rig: Any) -> None:
 
 def test_every_setpoint_sent_is_finite_and_within_the_limits(rig: Any) -> None:
     r: Rig = rig()
-    sent: list[Any] = []
-    for bridge in r.vehicles.values():
-        original = bridge.send_setpoint
-
-        def record(setpoint: Any, original: Any = original) -> None:
-            sent.append(setpoint)
-            original(setpoint)
-
-        bridge.send_setpoint = record  # type: ignore[method-assign]
+    sent = r.record_setpoints()
     r.fly(40)
     r.dmpc.failing = {0}  # and while v1 brakes
     r.fly(20)

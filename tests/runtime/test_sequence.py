@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-from typing import Any
 
 import pytest
 
@@ -44,15 +43,7 @@ def test_every_setpoint_of_the_mission_goes_through_the_choke_point() -> None:
         four_vehicles(), settings=dataclasses.replace(four_vehicles().settings, altitude_gain=30.0)
     )
     r = Rig.on_ground(mission)
-    sent: list[Any] = []
-    for bridge in r.vehicles.values():
-        original = bridge.send_setpoint
-
-        def record(setpoint: Any, original: Any = original) -> None:
-            sent.append(setpoint)
-            original(setpoint)
-
-        bridge.send_setpoint = record  # type: ignore[method-assign]
+    sent = r.record_setpoints()
     try:
         summary = r.sequence.run()
         assert summary.completed, (summary.reason, r.lines)
