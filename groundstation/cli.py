@@ -33,7 +33,6 @@ if TYPE_CHECKING:
     from groundstation.control.types import StepRecord
     from groundstation.missions import Mission
     from groundstation.runtime.station import FlightSummary
-    from groundstation.safety.preflight import ParameterRule
     from sim.runner import RunResult
 
 
@@ -494,21 +493,9 @@ def check_table(mission: Mission, g: Guarantees) -> Table:
         ):
             table.add_row(
                 escape(f"parameters ({autopilot})"),
-                escape(", ".join(_rule_text(r) for r in rules)),
+                escape(", ".join(f"{r.name} {r.describe()}" for r in rules)),
             )
     return table
-
-
-def _rule_text(rule: ParameterRule) -> str:
-    if rule.equals is not None:
-        return f"{rule.name} = {rule.equals:g}"
-    if rule.one_of:
-        return f"{rule.name} one of {', '.join(f'{x:g}' for x in rule.one_of)}"
-    if rule.minimum is not None and rule.maximum is not None:
-        return f"{rule.name} in {rule.minimum:g}..{rule.maximum:g}"
-    if rule.minimum is not None:
-        return f"{rule.name} >= {rule.minimum:g}"
-    return f"{rule.name} <= {rule.maximum:g}"
 
 
 def _cmd_sitl(args: argparse.Namespace) -> int:

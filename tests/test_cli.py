@@ -241,7 +241,7 @@ def test_check_validates_a_mission_without_flying_it(
     out = capsys.readouterr().out
     assert "mission px4-3: valid" in out and "nothing was connected or flown" in out
     assert "2.900 m" in out  # r_n − α = 3.0 − 0.1
-    assert "MPC_XY_VEL_I_ACC in 1.6..2.4" in out  # what pre-arm will require
+    assert "MPC_XY_VEL_I_ACC in [1.6, 2.4]" in out  # what pre-arm will require
     assert "connect → prearm → arm → takeoff 3 m → flock 30 s" in " ".join(out.split())
 
 
