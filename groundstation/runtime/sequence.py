@@ -17,7 +17,7 @@ from __future__ import annotations
 import concurrent.futures
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -286,8 +286,14 @@ class MissionSequence:
     ) -> list[tuple[Vehicle, Exception]]:
         """``action`` for every vehicle at once, each on its command thread; the
         failures, each reported with the vehicle's name."""
+        return self._failures(name, {self._fleet.call(v, action, v): v for v in vehicles})
+
+    def _failures(
+        self, name: str, futures: Mapping[concurrent.futures.Future[Any], Vehicle]
+    ) -> list[tuple[Vehicle, Exception]]:
+        """Each vehicle's command result (waiting for it); the failures, each reported
+        with the vehicle's name."""
         failures: list[tuple[Vehicle, Exception]] = []
-        futures = {self._fleet.call(v, action, v): v for v in vehicles}
         for fut, v in futures.items():
             try:
                 fut.result()
@@ -411,14 +417,7 @@ class MissionSequence:
                     for what, vids in lacking.items()
                 )
             )
-        failures: list[tuple[Vehicle, Exception]] = []
-        for fut, v in futures.items():
-            try:
-                fut.result()
-            except Exception as e:  # collected and reported with the vehicle's name
-                failures.append((v, e))
-                self._progress(f"{v.vid}: wait ready failed: {e}")
-        return failures
+        return self._failures("wait ready", futures)
 
     def _check_parameters(self) -> list[str]:
         """Read the autopilot parameters of every MAVLink vehicle (all at once, each on
